@@ -1,0 +1,63 @@
+//! Subcommands, one file each.
+
+use std::io::Write;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Subcommand;
+use serde::Serialize;
+
+mod bench;
+mod demo;
+mod inspect;
+mod sim;
+
+/// Every subcommand.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the whole pipeline on the virtual lab: record takes and inspect them.
+    Demo(demo::Args),
+    /// Simulate takes in the virtual lab: articulated objects or calibration boards.
+    Sim(sim::Args),
+    /// Report on a recording: streams, frames, duration, dropped frames, metadata.
+    Inspect(inspect::Args),
+    /// Benchmarks that print a table of figures.
+    #[command(subcommand)]
+    Bench(bench::Bench),
+}
+
+/// Runs one subcommand.
+pub fn run(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
+        Command::Demo(args) => demo::run(&args),
+        Command::Sim(args) => sim::run(&args),
+        Command::Inspect(args) => inspect::run(&args),
+        Command::Bench(bench) => bench::run(&bench),
+    }
+}
+
+/// Prints a value as pretty JSON on standard output.
+pub fn print_json<T: Serialize>(value: &T) -> anyhow::Result<()> {
+    let mut out = std::io::stdout().lock();
+    serde_json::to_writer_pretty(&mut out, value).context("writing JSON to standard output")?;
+    writeln!(out).context("writing to standard output")?;
+    Ok(())
+}
+
+/// Prints text on standard output.
+pub fn print_text(text: &str) -> anyhow::Result<()> {
+    let mut out = std::io::stdout().lock();
+    out.write_all(text.as_bytes())
+        .context("writing to standard output")?;
+    Ok(())
+}
+
+/// A plain-text table with a header row.
+pub fn table(header: &[&str], rows: Vec<Vec<String>>, right: &[usize]) -> String {
+    let mut all = vec![header.iter().map(|s| (*s).to_owned()).collect::<Vec<_>>()];
+    all.extend(rows);
+    let mut s = String::new();
+    // Writing into a String cannot fail.
+    let _ = pokenet_capture::write_table(&mut s, &all, right);
+    s
+}
