@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs the system packages the workspace builds against (Debian 12 / bookworm):
-# OpenCV 4.6 with the contrib modules (aruco), clang/libclang for the opencv crate's binding
-# generator, and the OpenCV sample images used by the calibration tests.
+# OpenCV 4.6 with the contrib modules (aruco) and clang/libclang for the opencv crate's binding
+# generator.
 # Used by README.md and .ci/run; safe to run again (apt skips what is installed).
 set -euo pipefail
 

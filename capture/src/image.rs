@@ -162,7 +162,7 @@ impl FrameImage {
     }
 
     /// The frame as a PNG file: 8-bit grey or colour, 16-bit grey millimetres for depth (lossless,
-    /// so depth PNGs load back as millimetres in OpenCV, Open3D or numpy).
+    /// so depth PNGs load back as millimetres in `OpenCV`, `Open3D` or numpy).
     pub fn to_png(&self) -> Result<Vec<u8>> {
         match self {
             Self::Depth16 {

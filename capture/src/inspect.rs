@@ -237,9 +237,6 @@ pub fn inspect(path: impl AsRef<Path>) -> Result<InspectReport> {
     })
 }
 
-/// Formats rows as columns: each column as wide as its widest cell, two spaces apart; columns
-/// listed in `right` are right-aligned.
-
 fn opt<T: fmt::Display>(v: Option<T>) -> String {
     v.map_or_else(|| "-".to_owned(), |v| v.to_string())
 }

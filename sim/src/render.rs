@@ -902,7 +902,7 @@ mod edge_tests {
                 let ray_y = f64::from(r.ray(200, y)[1]);
                 // Intersect the ray plane y with the marker plane and find the projected edge.
                 let edge_dir = pose.rotation * Vector3::y();
-                let p0 = pose * nalgebra::Point3::new(1.0 / 6.0, 0.0, 0.0);
+                let p0 = pose * Point3::new(1.0 / 6.0, 0.0, 0.0);
                 // Points on the edge line: p0 + t·edge_dir; pick t so the point's y/z = ray_y.
                 let t = (ray_y * p0.z - p0.y) / (edge_dir.y - ray_y * edge_dir.z);
                 let p = p0 + edge_dir * t;

@@ -18,7 +18,7 @@ pub enum Command {
     /// Run the whole pipeline on the virtual lab: record takes and inspect them.
     Demo(demo::Args),
     /// Simulate takes in the virtual lab: articulated objects or calibration boards.
-    Sim(sim::Args),
+    Sim(Box<sim::Args>),
     /// Report on a recording: streams, frames, duration, dropped frames, metadata.
     Inspect(inspect::Args),
     /// Benchmarks that print a table of figures.

@@ -9,8 +9,8 @@ use indicatif::MultiProgress;
 use pokenet_calibration::Board;
 use pokenet_capture::{ChunkCompression, ColorEncoding, human_bytes};
 use pokenet_sim::{
-    Category, ColorSensorConfig, DepthSensorConfig, Progress, SimConfig, SimReport, Subject,
-    simulate,
+    Category, ColorSensorConfig, DepthSensorConfig, Progress, SimConfig, SimError, SimReport,
+    Subject, simulate,
 };
 use serde::Serialize;
 
@@ -117,10 +117,10 @@ pub struct Args {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Frames per second.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub fps: Option<f64>,
     /// Cut the take after this many seconds.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Colour image size, `WIDTHxHEIGHT` (default 1280x720).
     #[arg(long)]
@@ -138,10 +138,10 @@ pub struct Args {
     #[arg(long)]
     pub dictionary: Option<String>,
     /// Side of object markers in metres.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub marker_size: Option<f64>,
     /// Chance that a stream drops a frame.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub drop_probability: Option<f64>,
     /// Leave the demonstrator's hand and forearm out.
     #[arg(long)]
@@ -153,10 +153,10 @@ pub struct Args {
     #[arg(long, default_value = "7x5")]
     pub squares: Size,
     /// Board: square side in metres.
-    #[arg(long, default_value_t = 0.04)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.04)]
     pub square_size: f64,
     /// Board: ChArUco marker side in metres (default 3/4 of the square).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub board_marker_size: Option<f64>,
     /// Board: number of poses the board is held at.
     #[arg(long)]
@@ -291,7 +291,11 @@ impl Args {
             config.rig.k3 = [0.0, 0.0];
             config.rig.tangential = 0.0;
         }
-        config.validate().context("invalid simulation settings")?;
+        config.validate().map_err(|e| match e {
+            // Its message already reads "invalid simulation settings: FIELD: …".
+            e @ SimError::InvalidConfig(_) => anyhow::Error::new(e),
+            e => anyhow::Error::new(e).context("invalid simulation settings"),
+        })?;
         Ok(config)
     }
 }
