@@ -8,6 +8,7 @@ set -euo pipefail
 packages=(
   clang
   libclang-dev
+  python3-pip
   libopencv-dev
   libopencv-contrib-dev
   pkg-config
@@ -19,13 +20,21 @@ for p in "${packages[@]}"; do
 done
 
 if [ ${#missing[@]} -eq 0 ]; then
-  echo "install-system-deps: all packages present"
-  exit 0
+  echo "install-system-deps: Debian packages present"
+else
+  echo "install-system-deps: installing ${missing[*]}"
+  sudo_cmd=()
+  if [ "$(id -u)" -ne 0 ]; then sudo_cmd=(sudo); fi
+  export DEBIAN_FRONTEND=noninteractive
+  "${sudo_cmd[@]}" apt-get update -qq
+  "${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}"
 fi
 
-echo "install-system-deps: installing ${missing[*]}"
-sudo_cmd=()
-if [ "$(id -u)" -ne 0 ]; then sudo_cmd=(sudo); fi
-export DEBIAN_FRONTEND=noninteractive
-"${sudo_cmd[@]}" apt-get update -qq
-"${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}"
+# Python packages of the tests (the official MCAP reader, numpy), for the user running the tests.
+if ! python3 -c "import mcap, mcap_protobuf, numpy" 2>/dev/null; then
+  echo "install-system-deps: installing Python test packages"
+  requirements="$(dirname "$0")/../tests/python/requirements.txt"
+  # Debian's own Python refuses user installs without the flag (PEP 668); others take them.
+  python3 -m pip install --quiet --user -r "$requirements" \
+    || python3 -m pip install --quiet --user --break-system-packages -r "$requirements"
+fi

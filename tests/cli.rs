@@ -8,7 +8,7 @@
 //!   no `.partial` left behind, `--json` naming the files; `inspect --json` on the take agrees
 //!   with what `sim` says it wrote (streams, frame counts, session metadata, the attachment);
 //! - determinism through the command line: the same seed gives the same recording and truth, a
-//!   different seed a different one (see [`same_seed_gives_byte_identical_recording`] for the
+//!   different seed a different one (see `same_seed_gives_byte_identical_recording` for the
 //!   one known difference);
 //! - `sim --board`: the board file next to the take and a board truth;
 //! - `sim --out-dir` batches: file names, skipping finished takes, redoing a missing one (and a
@@ -165,26 +165,32 @@ fn sim_take(category: &str, seed: u64, out: &Path, extra: &[&str]) -> Value {
         out.as_os_str(),
         "--json".as_ref(),
     ];
-    args.extend(SMALL.iter().map(OsStr::new));
+    for pair in SMALL.chunks(2) {
+        if !extra.contains(&pair[0]) {
+            args.extend(pair.iter().map(OsStr::new));
+        }
+    }
     args.extend(extra.iter().map(OsStr::new));
     pokenet(args).json()
 }
 
-/// `pokenet sim` with the small flags, an output in `dir` and `args`, expected to fail; returns
-/// standard error after checking that nothing was written.
+/// `pokenet sim` with an output in `dir`, `args` and the small flags `args` does not set,
+/// expected to fail; returns standard error after checking that nothing was written.
 fn sim_rejects(dir: &Path, args: &[&str]) -> String {
-    let out = dir.join("rejected").join("take.mcap");
+    let folder = dir.join("rejected");
+    let out = folder.join("take.mcap");
     let mut all: Vec<&OsStr> = vec!["sim".as_ref(), "--out".as_ref(), out.as_os_str()];
-    all.extend(SMALL.iter().map(OsStr::new));
+    for pair in SMALL.chunks(2) {
+        if !args.contains(&pair[0]) {
+            all.extend(pair.iter().map(OsStr::new));
+        }
+    }
     all.extend(args.iter().map(OsStr::new));
     let stderr = pokenet(all).failure();
     assert!(
-        !out.parent().is_some_and(Path::exists),
+        !folder.exists(),
         "rejected settings still wrote into {}",
-        out.parent()
-            .map(Path::display)
-            .map(|d| d.to_string())
-            .unwrap_or_default()
+        folder.display()
     );
     stderr
 }
@@ -445,10 +451,9 @@ fn same_seed_gives_same_recording_content_and_truth() {
     );
 }
 
-/// Byte-identical files need the attachment's `create_time` to come from the take, not the
-/// wall clock: `TakeWriter::attach` (capture/src/writer.rs) stamps `SystemTime::now()`.
+/// Regression: the attachment's `create_time` once came from the wall clock, so two runs of one
+/// seed differed in 18 bytes. It now comes from the take's start time.
 #[test]
-#[ignore = "bug: TakeWriter::attach stamps the attachment create_time with the wall clock"]
 fn same_seed_gives_byte_identical_recording() {
     let dir = tempfile::tempdir().unwrap();
     let takes = takes_by_seed(dir.path(), &[1, 1]);
@@ -665,6 +670,11 @@ fn batch_names_takes_skips_finished_ones_and_redoes_a_missing_one() {
     assert!(redone > 0, "the redone take has no frames");
     assert_eq!(modified(names[0]), before[0]);
     assert_eq!(modified(names[2]), before[2]);
+
+    // A recording without its ground truth is not finished either.
+    std::fs::remove_file(dir.join("box-0002_take001.truth.json")).unwrap();
+    assert_eq!(batch(&dir), expect(["skipped", "skipped", "ok"]));
+    assert!(dir.join("box-0002_take001.truth.json").exists());
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -704,7 +714,6 @@ fn zero_fps_is_rejected_naming_capture_fps() {
 #[test]
 fn zero_width_color_size_is_rejected_naming_rig_color_size() {
     let dir = tempfile::tempdir().unwrap();
-    // A later --color-size overrides the one in SMALL.
     let stderr = sim_rejects(dir.path(), &["--category", "box", "--color-size", "0x10"]);
     assert!(stderr.contains("rig.color_size"), "{stderr}");
     assert!(stderr.contains("0x10"), "{stderr}");
@@ -818,7 +827,15 @@ fn inspect_text_file_fails_saying_it_is_not_mcap() {
 #[test]
 fn inspect_truncated_take_fails_saying_how_many_frames_were_readable() {
     let dir = tempfile::tempdir().unwrap();
-    let (take, report) = small_take(dir.path(), "dishwasher");
+    // Frames big enough that the take spans many 4 MiB chunks: only frames of intact chunks
+    // count as readable.
+    let take = dir.path().join("take.mcap");
+    let report = sim_take(
+        "dishwasher",
+        1,
+        &take,
+        &["--color-size", "640x360", "--compression", "none"],
+    );
     let full = total_frames(&written_frames(&report));
     let bytes = std::fs::read(&take).unwrap();
     let cut = dir.path().join("cut.mcap");

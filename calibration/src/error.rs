@@ -40,7 +40,7 @@ pub enum CalibrationError {
         reason: String,
     },
     /// Reading or writing a file failed.
-    #[error("{action} {}: {source}", path.display())]
+    #[error("{action} {}", path.display())]
     Io {
         /// What was being done ("reading", "writing").
         action: &'static str,
@@ -50,7 +50,7 @@ pub enum CalibrationError {
         source: std::io::Error,
     },
     /// An OpenCV call failed.
-    #[error("OpenCV {call}: {source}")]
+    #[error("OpenCV {call}")]
     OpenCv {
         /// The OpenCV function.
         call: &'static str,

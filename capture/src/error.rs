@@ -11,7 +11,7 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum CaptureError {
     /// Reading, writing, creating or renaming the file failed.
-    #[error("I/O error: {source} in {}", path.display())]
+    #[error("I/O error in {}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
@@ -20,7 +20,7 @@ pub enum CaptureError {
         source: std::io::Error,
     },
     /// The MCAP library rejected a record or an operation.
-    #[error("MCAP error: {source} in {}", path.display())]
+    #[error("MCAP error in {}", path.display())]
     Mcap {
         /// The file.
         path: PathBuf,
@@ -138,7 +138,7 @@ pub enum CaptureError {
         name: String,
     },
     /// An object description does not parse.
-    #[error("cannot parse object description: {source} in {}", path.display())]
+    #[error("cannot parse object description {}", path.display())]
     Yaml {
         /// The file.
         path: PathBuf,

@@ -458,11 +458,15 @@ mod tests {
 
         std::fs::write(&path, "format_version: 1\nobject_id: [").unwrap();
         let msg = ObjectDescription::load(&path).unwrap_err().to_string();
-        assert!(msg.ends_with(&format!("in {}", path.display())), "{msg}");
+        assert!(msg.ends_with(&path.display().to_string()), "{msg}");
 
         std::fs::write(&path, "format_version: 1\nobject_idd: x\n").unwrap();
-        let msg = ObjectDescription::load(&path).unwrap_err().to_string();
-        assert!(msg.contains("object_idd"), "{msg}");
+        let err = ObjectDescription::load(&path).unwrap_err();
+        // The parser's message (with the field) is the error's source, as `{:#}` prints it.
+        let source = std::error::Error::source(&err)
+            .map(ToString::to_string)
+            .unwrap_or_default();
+        assert!(source.contains("object_idd"), "{err}: {source}");
     }
 
     #[test]

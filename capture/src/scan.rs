@@ -132,8 +132,10 @@ pub(crate) struct RecordStream {
 impl RecordStream {
     pub(crate) fn open(path: &Path) -> Result<Self> {
         let (file, size) = open_checked(path)?;
+        // Chunks are checked before any of their records is yielded, so a frame is only ever
+        // read from a chunk that is intact: "readable frames" of a damaged file are sound.
         let options = LinearReaderOptions::default()
-            .with_validate_chunk_crcs(true)
+            .with_prevalidate_chunk_crcs(true)
             .with_validate_data_section_crc(true)
             .with_validate_summary_section_crc(true)
             .with_record_length_limit(record_length_limit(size));

@@ -172,8 +172,13 @@ fn write_take(path: &Path, options: &WriterOptions, frames: &[Src]) -> WriteSumm
                 .unwrap(),
         }
     }
-    w.attach("cabinet-017.yaml", "application/yaml", YAML)
-        .unwrap();
+    w.attach(
+        "cabinet-017.yaml",
+        "application/yaml",
+        YAML,
+        1_700_000_000_000_000_000,
+    )
+    .unwrap();
     let summary = w.finish().unwrap();
     assert!(path.exists());
     assert!(!partial_path(path).exists());
@@ -581,8 +586,8 @@ fn writer_rejects_bad_input() {
         .write_depth("cam0_depth", 0, 0, DW, DH, &[0; 4])
         .unwrap_err();
     assert!(matches!(err, CaptureError::BadImage { .. }), "{err}");
-    w.attach("a", "text/plain", b"x").unwrap();
-    assert!(w.attach("a", "text/plain", b"y").is_err());
+    w.attach("a", "text/plain", b"x", 0).unwrap();
+    assert!(w.attach("a", "text/plain", b"y", 0).is_err());
     w.finish().unwrap();
 
     let mut s = session();
@@ -1041,8 +1046,28 @@ fn png_header_is_checked_before_decoding() {
     bytes[at + 17] = 0x01;
     bytes[at + 18] = 0x86;
     bytes[at + 19] = 0xA0;
+    // Clear the CRC of the chunk holding it (0 = "not computed"), so the reader gets as far as
+    // the PNG: chunk CRCs are checked before any record is read.
+    zero_chunk_crc(&mut bytes, at);
     let bad = write_file(dir.path(), "bad.mcap", &bytes);
     let take = Take::open(&bad).unwrap();
     let err = take.frames().find_map(Result::err).unwrap();
     assert!(err.to_string().contains("100000x48 PNG"), "{err}");
+}
+
+/// Sets the uncompressed CRC of the chunk record that contains byte `offset` to 0.
+fn zero_chunk_crc(bytes: &mut [u8], offset: usize) {
+    let mut pos = 8; // after the magic
+    while pos + 9 <= bytes.len() {
+        let op = bytes[pos];
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        let body = pos + 9;
+        if op == 0x06 && (body..body + len).contains(&offset) {
+            // Chunk body: start time u64, end time u64, uncompressed size u64, then the CRC u32.
+            bytes[body + 24..body + 28].fill(0);
+            return;
+        }
+        pos = body + len;
+    }
+    panic!("no chunk holds byte {offset}");
 }

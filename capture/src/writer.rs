@@ -552,21 +552,25 @@ impl TakeWriter {
         }
     }
 
-    /// Adds an attachment (e.g. the object description YAML), stamped with the latest frame
-    /// time. Names must be unique within the take.
-    pub fn attach(&mut self, name: &str, media_type: &str, bytes: &[u8]) -> Result<()> {
+    /// Adds an attachment (e.g. the object description YAML), logged at the latest frame time
+    /// and created at `create_time_ns` (ns since the Unix epoch: the session start for a real
+    /// capture; a fixed time keeps a simulated take reproducible). Names must be unique within
+    /// the take.
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        bytes: &[u8],
+        create_time_ns: u64,
+    ) -> Result<()> {
         if self.attachments.iter().any(|a| a == name) {
             return Err(CaptureError::invalid(format!(
                 "an attachment named {name:?} was already added"
             )));
         }
-        let create_time = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
-            .unwrap_or(0);
         let attachment = mcap::Attachment {
             log_time: self.last_ns,
-            create_time,
+            create_time: create_time_ns,
             name: name.to_owned(),
             media_type: media_type.to_owned(),
             data: std::borrow::Cow::Borrowed(bytes),

@@ -18,7 +18,7 @@ pub enum SimError {
     #[error(transparent)]
     Calibration(#[from] pokenet_calibration::CalibrationError),
     /// Reading or writing a file failed.
-    #[error("{action} {}: {source}", path.display())]
+    #[error("{action} {}", path.display())]
     Io {
         /// What was being done.
         action: &'static str,

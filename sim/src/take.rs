@@ -738,7 +738,12 @@ pub fn simulate_into(
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     if let Some(writer) = &mut writer {
-        writer.attach(&attach_name, "application/yaml", &description_bytes)?;
+        writer.attach(
+            &attach_name,
+            "application/yaml",
+            &description_bytes,
+            config.capture.start_time_ns,
+        )?;
     }
     let (tx, rx) = mpsc::sync_channel::<WriteJob>(4);
     let writer_thread = std::thread::spawn(
