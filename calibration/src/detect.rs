@@ -20,7 +20,7 @@ pub struct GreyImage<'a> {
 }
 
 impl GreyImage<'_> {
-    fn to_mat(&self) -> Result<Mat, CalibrationError> {
+    fn to_mat(self) -> Result<Mat, CalibrationError> {
         if self.data.len() != self.width as usize * self.height as usize {
             return Err(CalibrationError::InvalidInput(format!(
                 "grey image of {}x{} has {} bytes",
@@ -101,12 +101,13 @@ impl Detector {
         board.validate()?;
         let (charuco, dictionary) = match board.kind {
             BoardKind::Charuco => {
-                let dict = board
-                    .aruco_dictionary()?
-                    .ok_or_else(|| CalibrationError::InvalidBoard {
-                        field: "dictionary".into(),
-                        reason: "missing".into(),
-                    })?;
+                let dict =
+                    board
+                        .aruco_dictionary()?
+                        .ok_or_else(|| CalibrationError::InvalidBoard {
+                            field: "dictionary".into(),
+                            reason: "missing".into(),
+                        })?;
                 (Some(board.to_opencv_charuco()?), Some(dict.to_opencv()?))
             }
             BoardKind::Chessboard => (None, None),
@@ -160,15 +161,26 @@ impl Detector {
         Ok(detection)
     }
 
-    fn detect_charuco(&self, mat: &Mat, camera: Option<&CameraIntrinsics>) -> Result<Detection, CalibrationError> {
+    fn detect_charuco(
+        &self,
+        mat: &Mat,
+        camera: Option<&CameraIntrinsics>,
+    ) -> Result<Detection, CalibrationError> {
         let (Some(board), Some(dict)) = (&self.charuco, &self.dictionary) else {
             return Ok(Detection::default());
         };
         let mut corners: Vector<Vector<Point2f>> = Vector::new();
         let mut ids: Vector<i32> = Vector::new();
         let mut rejected: Vector<Vector<Point2f>> = Vector::new();
-        opencv::aruco::detect_markers(mat, dict, &mut corners, &mut ids, &self.params, &mut rejected)
-            .map_err(CalibrationError::cv("detectMarkers"))?;
+        opencv::aruco::detect_markers(
+            mat,
+            dict,
+            &mut corners,
+            &mut ids,
+            &self.params,
+            &mut rejected,
+        )
+        .map_err(CalibrationError::cv("detectMarkers"))?;
         let mut detection = Detection {
             view: None,
             marker_ids: ids.iter().map(|i| i as u32).collect(),
@@ -269,9 +281,15 @@ impl Detector {
     fn detect_chessboard(&self, mat: &Mat) -> Result<Detection, CalibrationError> {
         let (nx, ny) = self.board.inner_corners_xy();
         let mut corners: Vector<Point2f> = Vector::new();
-        let flags = opencv::calib3d::CALIB_CB_ADAPTIVE_THRESH | opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE;
-        let found = opencv::calib3d::find_chessboard_corners(mat, Size::new(nx as i32, ny as i32), &mut corners, flags)
-            .map_err(CalibrationError::cv("findChessboardCorners"))?;
+        let flags =
+            opencv::calib3d::CALIB_CB_ADAPTIVE_THRESH | opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE;
+        let found = opencv::calib3d::find_chessboard_corners(
+            mat,
+            Size::new(nx as i32, ny as i32),
+            &mut corners,
+            flags,
+        )
+        .map_err(CalibrationError::cv("findChessboardCorners"))?;
         if !found || corners.len() != (nx * ny) as usize {
             return Ok(Detection::default());
         }
@@ -299,7 +317,11 @@ impl Detector {
                 index: 0,
                 timestamp_ns: None,
                 image_size: (0, 0),
-                corners: pts.into_iter().enumerate().map(|(i, p)| (i as u32, p)).collect(),
+                corners: pts
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, p)| (i as u32, p))
+                    .collect(),
                 markers: 0,
                 sharpness: 0.0,
             }),
@@ -327,8 +349,16 @@ fn sharpness(mat: &Mat, corners: &[(u32, Point2<f64>)]) -> Result<f64, Calibrati
     let roi = Mat::roi(mat, opencv::core::Rect::new(rx0, ry0, rx1 - rx0, ry1 - ry0))
         .map_err(CalibrationError::cv("Mat::roi"))?;
     let mut lap = Mat::default();
-    opencv::imgproc::laplacian(&roi, &mut lap, opencv::core::CV_32F, 3, 1.0, 0.0, opencv::core::BORDER_DEFAULT)
-        .map_err(CalibrationError::cv("Laplacian"))?;
+    opencv::imgproc::laplacian(
+        &roi,
+        &mut lap,
+        opencv::core::CV_32F,
+        3,
+        1.0,
+        0.0,
+        opencv::core::BORDER_DEFAULT,
+    )
+    .map_err(CalibrationError::cv("Laplacian"))?;
     let mut mean = Mat::default();
     let mut std = Mat::default();
     opencv::core::mean_std_dev(&lap, &mut mean, &mut std, &opencv::core::no_array())

@@ -187,33 +187,65 @@ pub(crate) fn image_points(view: &BoardView) -> Vector<Point2f> {
         .collect()
 }
 
-pub(crate) fn mat_to_intrinsics(k: &Mat, d: &Mat, size: (u32, u32)) -> Result<CameraIntrinsics, CalibrationError> {
+pub(crate) fn mat_to_intrinsics(
+    k: &Mat,
+    d: &Mat,
+    size: (u32, u32),
+) -> Result<CameraIntrinsics, CalibrationError> {
     let at = |m: &Mat, r: i32, c: i32| -> Result<f64, CalibrationError> {
-        m.at_2d::<f64>(r, c).copied().map_err(CalibrationError::cv("Mat::at_2d"))
+        m.at_2d::<f64>(r, c)
+            .copied()
+            .map_err(CalibrationError::cv("Mat::at_2d"))
     };
     let dist: Vec<f64> = (0..d.total() as i32)
-        .map(|i| d.at::<f64>(i).copied().map_err(CalibrationError::cv("Mat::at")))
+        .map(|i| {
+            d.at::<f64>(i)
+                .copied()
+                .map_err(CalibrationError::cv("Mat::at"))
+        })
         .collect::<Result<_, _>>()?;
-    let distortion = BrownConrady::from_slice(&dist)
-        .map_err(|e| CalibrationError::InvalidInput(format!("calibration gave an unusable lens: {e}")))?;
-    CameraIntrinsics::new(size.0, size.1, at(k, 0, 0)?, at(k, 1, 1)?, at(k, 0, 2)?, at(k, 1, 2)?, distortion)
-        .map_err(|e| CalibrationError::InvalidInput(format!("calibration gave an unusable camera: {e}")))
+    let distortion = BrownConrady::from_slice(&dist).map_err(|e| {
+        CalibrationError::InvalidInput(format!("calibration gave an unusable lens: {e}"))
+    })?;
+    CameraIntrinsics::new(
+        size.0,
+        size.1,
+        at(k, 0, 0)?,
+        at(k, 1, 1)?,
+        at(k, 0, 2)?,
+        at(k, 1, 2)?,
+        distortion,
+    )
+    .map_err(|e| {
+        CalibrationError::InvalidInput(format!("calibration gave an unusable camera: {e}"))
+    })
 }
 
 pub(crate) fn intrinsics_to_mats(k: &CameraIntrinsics) -> Result<(Mat, Mat), CalibrationError> {
     let km = Mat::from_slice_2d(&[[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
         .map_err(CalibrationError::cv("Mat::from_slice_2d"))?;
-    let d = Mat::from_slice_2d(&[k.distortion.to_array()]).map_err(CalibrationError::cv("Mat::from_slice_2d"))?;
+    let d = Mat::from_slice_2d(&[k.distortion.to_array()])
+        .map_err(CalibrationError::cv("Mat::from_slice_2d"))?;
     Ok((km, d))
 }
 
 fn vec3(m: &Mat) -> Result<Vector3<f64>, CalibrationError> {
-    let g = |i| m.at::<f64>(i).copied().map_err(CalibrationError::cv("Mat::at"));
+    let g = |i| {
+        m.at::<f64>(i)
+            .copied()
+            .map_err(CalibrationError::cv("Mat::at"))
+    };
     Ok(Vector3::new(g(0)?, g(1)?, g(2)?))
 }
 
 /// Runs OpenCV's `calibrateCamera` on `views`.
-pub(crate) fn fit(board: &Board, views: &[&BoardView], size: (u32, u32), options: &IntrinsicsOptions, guess: Option<&CameraIntrinsics>) -> Result<Fit, CalibrationError> {
+pub(crate) fn fit(
+    board: &Board,
+    views: &[&BoardView],
+    size: (u32, u32),
+    options: &IntrinsicsOptions,
+    guess: Option<&CameraIntrinsics>,
+) -> Result<Fit, CalibrationError> {
     let obj: Vector<Vector<Point3f>> = views.iter().map(|v| object_points(board, v)).collect();
     let img: Vector<Vector<Point2f>> = views.iter().map(|v| image_points(v)).collect();
     let (mut k, mut d) = match guess {
@@ -244,7 +276,8 @@ pub(crate) fn fit(board: &Board, views: &[&BoardView], size: (u32, u32), options
     let mut std_in = Mat::default();
     let mut std_ex = Mat::default();
     let mut per_view = Mat::default();
-    let criteria = TermCriteria::new(3, 100, 1e-12).map_err(CalibrationError::cv("TermCriteria"))?;
+    let criteria =
+        TermCriteria::new(3, 100, 1e-12).map_err(CalibrationError::cv("TermCriteria"))?;
     let rms = opencv::calib3d::calibrate_camera_extended(
         &obj,
         &img,
@@ -265,7 +298,9 @@ pub(crate) fn fit(board: &Board, views: &[&BoardView], size: (u32, u32), options
     Ok(Fit {
         intrinsics,
         rms,
-        per_view: (0..views.len() as i32).map(|i| per_view.at::<f64>(i).copied().unwrap_or(f64::NAN)).collect(),
+        per_view: (0..views.len() as i32)
+            .map(|i| per_view.at::<f64>(i).copied().unwrap_or(f64::NAN))
+            .collect(),
         rvecs: rvecs.iter().map(|m| vec3(&m)).collect::<Result<_, _>>()?,
         tvecs: tvecs.iter().map(|m| vec3(&m)).collect::<Result<_, _>>()?,
         std_dev: IntrinsicsStdDev {
@@ -284,7 +319,8 @@ fn tilt_of(rvec: &Vector3<f64>) -> (f64, usize) {
     let r = nalgebra::Rotation3::from_scaled_axis(*rvec);
     let n = r * Vector3::z();
     let tilt = pokenet_geom::safe_acos(n.z.abs()).to_degrees();
-    let sector = ((n.y.atan2(n.x) + std::f64::consts::PI) / (std::f64::consts::TAU / 8.0)) as usize % 8;
+    let sector =
+        ((n.y.atan2(n.x) + std::f64::consts::PI) / (std::f64::consts::TAU / 8.0)) as usize % 8;
     (tilt, sector)
 }
 
@@ -312,8 +348,13 @@ fn cells_of(view: &BoardView, size: (u32, u32), grid: [u32; 2]) -> BTreeSet<(u32
 /// Mean displacement between two views' common corners, or `None` when they share too few.
 fn displacement(a: &BoardView, b: &BoardView) -> Option<f64> {
     let bm: BTreeMap<u32, Point2<f64>> = b.corners.iter().copied().collect();
-    let d: Vec<f64> = a.corners.iter().filter_map(|(id, p)| bm.get(id).map(|q| (p - q).norm())).collect();
-    (d.len() * 2 >= a.corners.len().max(b.corners.len())).then(|| d.iter().sum::<f64>() / d.len() as f64)
+    let d: Vec<f64> = a
+        .corners
+        .iter()
+        .filter_map(|(id, p)| bm.get(id).map(|q| (p - q).norm()))
+        .collect();
+    (d.len() * 2 >= a.corners.len().max(b.corners.len()))
+        .then(|| d.iter().sum::<f64>() / d.len() as f64)
 }
 
 /// Calibrates the intrinsics of `camera` from the board views in `source`.
@@ -347,11 +388,17 @@ pub fn calibrate_intrinsics(
         }
         Ok(())
     })?;
-    let size = size.ok_or_else(|| CalibrationError::InvalidInput(format!("no frames in {source_name}")))?;
+    let size =
+        size.ok_or_else(|| CalibrationError::InvalidInput(format!("no frames in {source_name}")))?;
     check_layout(board, &marker_evidence, &source_name)?;
     let all_views: Vec<BoardView> = detections.into_iter().filter_map(|d| d.view).collect();
     if all_views.is_empty() {
-        return Err(diagnose_no_board(source, board, &marker_evidence, &source_name));
+        return Err(diagnose_no_board(
+            source,
+            board,
+            &marker_evidence,
+            &source_name,
+        ));
     }
     let mut status: Vec<ViewStatus> = vec![ViewStatus::Used; all_views.len()];
     for (s, v) in status.iter_mut().zip(&all_views) {
@@ -376,7 +423,8 @@ pub fn calibrate_intrinsics(
             continue;
         }
         let duplicate = kept.iter().any(|&j| {
-            displacement(&all_views[i], &all_views[j]).is_some_and(|d| d < options.duplicate_fraction * diagonal)
+            displacement(&all_views[i], &all_views[j])
+                .is_some_and(|d| d < options.duplicate_fraction * diagonal)
         });
         if duplicate {
             // Keep the sharper of the two.
@@ -411,24 +459,45 @@ pub fn calibrate_intrinsics(
         }
     }
     let mut views: Vec<BoardView> = all_views.clone();
-    let (mut fitted, mut used) = fit_with_outliers(board, &views, &selected, &mut status, size, options, None, &source_name)?;
+    let (mut fitted, mut used) = fit_with_outliers(
+        board,
+        &views,
+        &selected,
+        &mut status,
+        size,
+        options,
+        None,
+        &source_name,
+    )?;
     // ChArUco: detect the chosen views again, interpolating corners through the lens model.
     if board.kind == BoardKind::Charuco {
         let wanted: BTreeSet<usize> = used.iter().map(|&i| views[i].index).collect();
         let mut redetected: BTreeMap<usize, BoardView> = BTreeMap::new();
-        source.visit(Some(&wanted), &mut |index, name, ts, image: GreyImage<'_>| {
-            let d = detector.detect(&image, name, index, ts, Some(&fitted.intrinsics))?;
-            if let Some(v) = d.view {
-                redetected.insert(index, v);
-            }
-            Ok(())
-        })?;
+        source.visit(
+            Some(&wanted),
+            &mut |index, name, ts, image: GreyImage<'_>| {
+                let d = detector.detect(&image, name, index, ts, Some(&fitted.intrinsics))?;
+                if let Some(v) = d.view {
+                    redetected.insert(index, v);
+                }
+                Ok(())
+            },
+        )?;
         for &i in &used {
             if let Some(v) = redetected.remove(&views[i].index) {
                 views[i] = v;
             }
         }
-        let (f2, u2) = fit_with_outliers(board, &views, &used, &mut status, size, options, Some(&fitted.intrinsics), &source_name)?;
+        let (f2, u2) = fit_with_outliers(
+            board,
+            &views,
+            &used,
+            &mut status,
+            size,
+            options,
+            Some(&fitted.intrinsics),
+            &source_name,
+        )?;
         fitted = f2;
         used = u2;
     }
@@ -452,7 +521,12 @@ pub fn calibrate_intrinsics(
             tilt_deg: per_view.get(&i).map(|p| p.1),
         })
         .collect();
-    let coverage = coverage_of(&used_views, size, options.grid, per_view.values().map(|p| p.1).fold(0.0, f64::max));
+    let coverage = coverage_of(
+        &used_views,
+        size,
+        options.grid,
+        per_view.values().map(|p| p.1).fold(0.0, f64::max),
+    );
     let mut report = IntrinsicsReport {
         camera: camera.to_owned(),
         source: source_name,
@@ -484,14 +558,28 @@ fn why_not(status: &[ViewStatus]) -> String {
 }
 
 /// The tilt bin of every view in `kept` under a preliminary model.
-fn tilts_of(board: &Board, kept: &[usize], views: &[BoardView], k: &CameraIntrinsics) -> Result<BTreeMap<usize, usize>, CalibrationError> {
+fn tilts_of(
+    board: &Board,
+    kept: &[usize],
+    views: &[BoardView],
+    k: &CameraIntrinsics,
+) -> Result<BTreeMap<usize, usize>, CalibrationError> {
     let (km, d) = intrinsics_to_mats(k)?;
     let mut out = BTreeMap::new();
     for &i in kept {
         let mut rvec = Mat::default();
         let mut tvec = Mat::default();
-        let ok = opencv::calib3d::solve_pnp(&object_points(board, &views[i]), &image_points(&views[i]), &km, &d, &mut rvec, &mut tvec, false, opencv::calib3d::SOLVEPNP_ITERATIVE)
-            .map_err(CalibrationError::cv("solvePnP"))?;
+        let ok = opencv::calib3d::solve_pnp(
+            &object_points(board, &views[i]),
+            &image_points(&views[i]),
+            &km,
+            &d,
+            &mut rvec,
+            &mut tvec,
+            false,
+            opencv::calib3d::SOLVEPNP_ITERATIVE,
+        )
+        .map_err(CalibrationError::cv("solvePnP"))?;
         if ok {
             let (t, s) = tilt_of(&vec3(&rvec)?);
             out.insert(i, tilt_bin(t, s));
@@ -502,8 +590,17 @@ fn tilts_of(board: &Board, kept: &[usize], views: &[BoardView], k: &CameraIntrin
 
 /// Greedy choice of up to `max_views` views: each step adds the view that covers the most new
 /// grid cells, with a bonus for a new tilt bin.
-fn greedy(kept: &[usize], views: &[BoardView], size: (u32, u32), options: &IntrinsicsOptions, tilts: &BTreeMap<usize, usize>) -> Vec<usize> {
-    let cells: BTreeMap<usize, BTreeSet<(u32, u32)>> = kept.iter().map(|&i| (i, cells_of(&views[i], size, options.grid))).collect();
+fn greedy(
+    kept: &[usize],
+    views: &[BoardView],
+    size: (u32, u32),
+    options: &IntrinsicsOptions,
+    tilts: &BTreeMap<usize, usize>,
+) -> Vec<usize> {
+    let cells: BTreeMap<usize, BTreeSet<(u32, u32)>> = kept
+        .iter()
+        .map(|&i| (i, cells_of(&views[i], size, options.grid)))
+        .collect();
     let mut covered: BTreeSet<(u32, u32)> = BTreeSet::new();
     let mut bins: BTreeSet<usize> = BTreeSet::new();
     let mut chosen: Vec<usize> = Vec::new();
@@ -584,16 +681,29 @@ fn fit_with_outliers(
     Ok((f, used))
 }
 
-pub(crate) fn project_board(board: &Board, view: &BoardView, k: &CameraIntrinsics, rvec: &Vector3<f64>, tvec: &Vector3<f64>) -> Vec<Point2<f64>> {
+pub(crate) fn project_board(
+    board: &Board,
+    view: &BoardView,
+    k: &CameraIntrinsics,
+    rvec: &Vector3<f64>,
+    tvec: &Vector3<f64>,
+) -> Vec<Point2<f64>> {
     let corners = board.inner_corners();
     let pose = pokenet_geom::Transform::<pokenet_geom::frame::Camera, pokenet_geom::frame::Board>::from_rvec_tvec(*rvec, *tvec);
     view.corners
         .iter()
-        .map(|(id, _)| k.project(&(pose * corners[*id as usize])).unwrap_or(Point2::new(f64::NAN, f64::NAN)))
+        .map(|(id, _)| {
+            k.project(&(pose * corners[*id as usize]))
+                .unwrap_or(Point2::new(f64::NAN, f64::NAN))
+        })
         .collect()
 }
 
-fn residuals_of(board: &Board, views: &[BoardView], f: &Fit) -> Result<Vec<(Point2<f64>, Vector2<f64>)>, CalibrationError> {
+fn residuals_of(
+    board: &Board,
+    views: &[BoardView],
+    f: &Fit,
+) -> Result<Vec<(Point2<f64>, Vector2<f64>)>, CalibrationError> {
     let mut out = Vec::new();
     for (k, v) in views.iter().enumerate() {
         let projected = project_board(board, v, &f.intrinsics, &f.rvecs[k], &f.tvecs[k]);
@@ -604,7 +714,12 @@ fn residuals_of(board: &Board, views: &[BoardView], f: &Fit) -> Result<Vec<(Poin
     Ok(out)
 }
 
-fn coverage_of(views: &[BoardView], size: (u32, u32), grid: [u32; 2], max_tilt_deg: f64) -> Coverage {
+fn coverage_of(
+    views: &[BoardView],
+    size: (u32, u32),
+    grid: [u32; 2],
+    max_tilt_deg: f64,
+) -> Coverage {
     let mut cells = BTreeSet::new();
     let mut tx = [0usize; 3];
     let mut ty = [0usize; 3];
@@ -647,12 +762,26 @@ fn warnings_of(r: &IntrinsicsReport) -> Vec<String> {
     }
     for (i, name) in ["left", "middle", "right"].iter().enumerate() {
         if r.coverage.thirds_x[i] < 0.05 {
-            w.push(format!("the {name} third of the image has {} corners: show the board there", if r.coverage.thirds_x[i] == 0.0 { "no" } else { "few" }));
+            w.push(format!(
+                "the {name} third of the image has {} corners: show the board there",
+                if r.coverage.thirds_x[i] == 0.0 {
+                    "no"
+                } else {
+                    "few"
+                }
+            ));
         }
     }
     for (i, name) in ["top", "middle", "bottom"].iter().enumerate() {
         if r.coverage.thirds_y[i] < 0.05 {
-            w.push(format!("the {name} third of the image has {} corners: show the board there", if r.coverage.thirds_y[i] == 0.0 { "no" } else { "few" }));
+            w.push(format!(
+                "the {name} third of the image has {} corners: show the board there",
+                if r.coverage.thirds_y[i] == 0.0 {
+                    "no"
+                } else {
+                    "few"
+                }
+            ));
         }
     }
     if r.coverage.fraction < 0.5 {
@@ -668,18 +797,31 @@ fn warnings_of(r: &IntrinsicsReport) -> Vec<String> {
         ));
     }
     if r.used < 10 {
-        w.push(format!("only {} views were usable; 15 or more give a stabler lens model", r.used));
+        w.push(format!(
+            "only {} views were usable; 15 or more give a stabler lens model",
+            r.used
+        ));
     }
     let rel = r.std_dev.fx / r.intrinsics.fx;
     if rel > 0.005 {
-        w.push(format!("the focal length is uncertain (±{:.2}%)", rel * 100.0));
+        w.push(format!(
+            "the focal length is uncertain (±{:.2}%)",
+            rel * 100.0
+        ));
     }
     w
 }
 
+/// The four corners of a marker on a board (board frame).
+type MarkerCorners = [nalgebra::Point3<f64>; 4];
+
 /// Checks the markers seen against the board's layout (ChArUco): ids the board does not have,
 /// or a layout that only fits with the board's width and height swapped.
-fn check_layout(board: &Board, evidence: &[Detection], source_name: &str) -> Result<(), CalibrationError> {
+fn check_layout(
+    board: &Board,
+    evidence: &[Detection],
+    source_name: &str,
+) -> Result<(), CalibrationError> {
     if board.kind != BoardKind::Charuco || evidence.is_empty() {
         return Ok(());
     }
@@ -692,7 +834,10 @@ fn check_layout(board: &Board, evidence: &[Detection], source_name: &str) -> Res
         reason,
         source_name: source_name.to_owned(),
     };
-    let in_range: Vec<&Detection> = evidence.iter().filter(|d| d.marker_ids.iter().all(|&id| id < count)).collect();
+    let in_range: Vec<&Detection> = evidence
+        .iter()
+        .filter(|d| d.marker_ids.iter().all(|&id| id < count))
+        .collect();
     if !foreign.is_empty() && in_range.len() * 2 < evidence.len() {
         return Err(mismatch(format!(
             "marker ids {:?} are not on a {}x{} board ({count} markers): the board is bigger, or another board is in view",
@@ -702,13 +847,19 @@ fn check_layout(board: &Board, evidence: &[Detection], source_name: &str) -> Res
         )));
     }
     let fit_error = |b: &Board| -> Result<Option<f64>, CalibrationError> {
-        let layout: BTreeMap<u32, [nalgebra::Point3<f64>; 4]> = b.markers()?.into_iter().map(|m| (m.id, m.corners_in_board)).collect();
+        let layout: BTreeMap<u32, MarkerCorners> = b
+            .markers()?
+            .into_iter()
+            .map(|m| (m.id, m.corners_in_board))
+            .collect();
         let mut errs = Vec::new();
         for d in &in_range {
             let mut src: Vector<Point2f> = Vector::new();
             let mut dst: Vector<Point2f> = Vector::new();
             for (id, c) in d.marker_ids.iter().zip(&d.marker_corners) {
-                let Some(board_c) = layout.get(id) else { continue };
+                let Some(board_c) = layout.get(id) else {
+                    continue;
+                };
                 for k in 0..4 {
                     src.push(Point2f::new(board_c[k].x as f32, board_c[k].y as f32));
                     dst.push(Point2f::new(c[k].x as f32, c[k].y as f32));
@@ -718,15 +869,27 @@ fn check_layout(board: &Board, evidence: &[Detection], source_name: &str) -> Res
                 continue;
             }
             let mut mask = Mat::default();
-            let h = opencv::calib3d::find_homography(&src, &dst, &mut mask, 0, 3.0).map_err(CalibrationError::cv("findHomography"))?;
+            let h = opencv::calib3d::find_homography(&src, &dst, &mut mask, 0, 3.0)
+                .map_err(CalibrationError::cv("findHomography"))?;
             if h.empty() {
                 continue;
             }
             let mut projected: Vector<Point2f> = Vector::new();
-            opencv::core::perspective_transform(&src, &mut projected, &h).map_err(CalibrationError::cv("perspectiveTransform"))?;
-            let e: f64 = projected.iter().zip(dst.iter()).map(|(p, q)| f64::from((p.x - q.x).hypot(p.y - q.y))).sum::<f64>() / projected.len() as f64;
+            opencv::core::perspective_transform(&src, &mut projected, &h)
+                .map_err(CalibrationError::cv("perspectiveTransform"))?;
+            let e: f64 = projected
+                .iter()
+                .zip(dst.iter())
+                .map(|(p, q)| f64::from((p.x - q.x).hypot(p.y - q.y)))
+                .sum::<f64>()
+                / projected.len() as f64;
             // Relative to the marker's size in the image.
-            let marker_px = d.marker_corners.iter().map(|c| (c[0] - c[1]).norm()).sum::<f64>() / d.marker_corners.len() as f64;
+            let marker_px = d
+                .marker_corners
+                .iter()
+                .map(|c| (c[0] - c[1]).norm())
+                .sum::<f64>()
+                / d.marker_corners.len() as f64;
             errs.push(e / marker_px.max(1.0));
         }
         errs.sort_by(f64::total_cmp);
@@ -758,7 +921,12 @@ fn check_layout(board: &Board, evidence: &[Detection], source_name: &str) -> Res
 }
 
 /// Explains why no view was found: another dictionary or board size fits a few frames.
-fn diagnose_no_board(source: &dyn FrameSource, board: &Board, evidence: &[Detection], source_name: &str) -> CalibrationError {
+fn diagnose_no_board(
+    source: &dyn FrameSource,
+    board: &Board,
+    evidence: &[Detection],
+    source_name: &str,
+) -> CalibrationError {
     let describe = describe_board(board);
     let mismatch = |reason: String| CalibrationError::BoardMismatch {
         reason,
@@ -771,10 +939,18 @@ fn diagnose_no_board(source: &dyn FrameSource, board: &Board, evidence: &[Detect
                 if Some(name) == board.dictionary.as_deref() {
                     continue;
                 }
-                let Ok(other) = Board::charuco(board.squares_x.max(3), board.squares_y.max(3), board.square_m, board.marker_m.unwrap_or(board.square_m * 0.75), name) else {
+                let Ok(other) = Board::charuco(
+                    board.squares_x.max(3),
+                    board.squares_y.max(3),
+                    board.square_m,
+                    board.marker_m.unwrap_or(board.square_m * 0.75),
+                    name,
+                ) else {
                     continue;
                 };
-                let Ok(det) = Detector::new(&other) else { continue };
+                let Ok(det) = Detector::new(&other) else {
+                    continue;
+                };
                 let mut found = 0;
                 let _ = source.visit(Some(&probe), &mut |i, n, t, image| {
                     if let Ok(d) = det.detect(&image, n, i, t, None) {
@@ -792,12 +968,27 @@ fn diagnose_no_board(source: &dyn FrameSource, board: &Board, evidence: &[Detect
         }
         BoardKind::Chessboard => {
             let (sx, sy) = (board.squares_x, board.squares_y);
-            for (x, y) in [(sy, sx), (sx + 1, sy), (sx - 1, sy), (sx, sy + 1), (sx, sy - 1), (sx + 1, sy + 1), (sx - 1, sy - 1)] {
-                let Ok(other) = Board::chessboard(x, y, board.square_m) else { continue };
-                let Ok(det) = Detector::new(&other) else { continue };
+            for (x, y) in [
+                (sy, sx),
+                (sx + 1, sy),
+                (sx - 1, sy),
+                (sx, sy + 1),
+                (sx, sy - 1),
+                (sx + 1, sy + 1),
+                (sx - 1, sy - 1),
+            ] {
+                let Ok(other) = Board::chessboard(x, y, board.square_m) else {
+                    continue;
+                };
+                let Ok(det) = Detector::new(&other) else {
+                    continue;
+                };
                 let mut found = 0;
                 let _ = source.visit(Some(&probe), &mut |i, n, t, image| {
-                    if det.detect(&image, n, i, t, None).is_ok_and(|d| d.view.is_some()) {
+                    if det
+                        .detect(&image, n, i, t, None)
+                        .is_ok_and(|d| d.view.is_some())
+                    {
                         found += 1;
                     }
                     Ok(())

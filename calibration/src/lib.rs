@@ -15,9 +15,18 @@
 //! - **Units**: metres for every length in board files.
 
 mod board;
+mod detect;
 mod dictionary;
 mod error;
+mod intrinsics;
+mod source;
 
 pub use board::{BOARD_FORMAT_VERSION, Board, BoardKind, BoardMarker, BoardPattern};
+pub use detect::{BoardView, Detection, Detector, GreyImage};
 pub use dictionary::{ArucoDictionary, dictionary_names};
 pub use error::CalibrationError;
+pub use intrinsics::{
+    Coverage, IntrinsicsOptions, IntrinsicsReport, IntrinsicsStdDev, ViewReport, ViewStatus,
+    calibrate_intrinsics, describe_board, rms_limit_px,
+};
+pub use source::{FrameSource, FrameVisitor, ImageFolder, RecordingStream};

@@ -20,7 +20,11 @@ pub trait FrameSource {
     /// Names the images for messages (`take.mcap, stream cam0`).
     fn describe(&self) -> String;
     /// Visits the frames in order; with `only`, just those indices (a second pass).
-    fn visit(&self, only: Option<&BTreeSet<usize>>, f: &mut FrameVisitor<'_>) -> Result<(), CalibrationError>;
+    fn visit(
+        &self,
+        only: Option<&BTreeSet<usize>>,
+        f: &mut FrameVisitor<'_>,
+    ) -> Result<(), CalibrationError>;
 }
 
 /// Image files (PNG, JPEG, … anything OpenCV reads), sorted by name.
@@ -66,7 +70,9 @@ impl ImageFolder {
     /// Given files, in the order given.
     pub fn from_files(label: &str, files: Vec<PathBuf>) -> Result<Self, CalibrationError> {
         if files.is_empty() {
-            return Err(CalibrationError::InvalidInput(format!("no image files for {label}")));
+            return Err(CalibrationError::InvalidInput(format!(
+                "no image files for {label}"
+            )));
         }
         Ok(Self {
             label: label.to_owned(),
@@ -86,7 +92,11 @@ impl FrameSource for ImageFolder {
         self.label.clone()
     }
 
-    fn visit(&self, only: Option<&BTreeSet<usize>>, f: &mut FrameVisitor<'_>) -> Result<(), CalibrationError> {
+    fn visit(
+        &self,
+        only: Option<&BTreeSet<usize>>,
+        f: &mut FrameVisitor<'_>,
+    ) -> Result<(), CalibrationError> {
         let mut first: Option<(String, (u32, u32))> = None;
         for (i, path) in self.files.iter().enumerate() {
             if only.is_some_and(|o| !o.contains(&i)) {
@@ -113,8 +123,15 @@ impl FrameSource for ImageFolder {
                 }
                 Some(_) => {}
             }
-            let mat = if mat.is_continuous() { mat } else { mat.try_clone().map_err(CalibrationError::cv("Mat::clone"))? };
-            let data = mat.data_bytes().map_err(CalibrationError::cv("Mat::data_bytes"))?;
+            let mat = if mat.is_continuous() {
+                mat
+            } else {
+                mat.try_clone()
+                    .map_err(CalibrationError::cv("Mat::clone"))?
+            };
+            let data = mat
+                .data_bytes()
+                .map_err(CalibrationError::cv("Mat::data_bytes"))?;
             f(
                 i,
                 &name,
@@ -166,7 +183,11 @@ impl FrameSource for RecordingStream {
         format!("{}, stream {}", self.take.path().display(), self.stream)
     }
 
-    fn visit(&self, only: Option<&BTreeSet<usize>>, f: &mut FrameVisitor<'_>) -> Result<(), CalibrationError> {
+    fn visit(
+        &self,
+        only: Option<&BTreeSet<usize>>,
+        f: &mut FrameVisitor<'_>,
+    ) -> Result<(), CalibrationError> {
         let mut index = 0;
         for frame in self.take.frames() {
             let frame = frame?;
@@ -180,7 +201,10 @@ impl FrameSource for RecordingStream {
             }
             let (width, height) = frame.image.size();
             let grey = frame.image.to_mono8().ok_or_else(|| {
-                CalibrationError::InvalidInput(format!("stream {} has no colour frames", self.stream))
+                CalibrationError::InvalidInput(format!(
+                    "stream {} has no colour frames",
+                    self.stream
+                ))
             })?;
             let name = format!("{} frame {i}", self.describe());
             f(
