@@ -156,8 +156,11 @@ pub struct IntrinsicsReport {
     pub used_views: Vec<BoardView>,
     /// Per used corner: where it was seen and the residual (seen − projected), px.
     #[serde(skip)]
-    pub residuals: Vec<(Point2<f64>, Vector2<f64>)>,
+    pub residuals: Vec<Residual>,
 }
+
+/// Where a corner was seen and its residual (seen − projected), px.
+pub type Residual = (Point2<f64>, Vector2<f64>);
 
 /// A `calibrateCamera` result.
 pub(crate) struct Fit {

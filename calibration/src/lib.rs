@@ -26,7 +26,7 @@ pub use detect::{BoardView, Detection, Detector, GreyImage};
 pub use dictionary::{ArucoDictionary, dictionary_names};
 pub use error::CalibrationError;
 pub use intrinsics::{
-    Coverage, IntrinsicsOptions, IntrinsicsReport, IntrinsicsStdDev, ViewReport, ViewStatus,
-    calibrate_intrinsics, describe_board, rms_limit_px,
+    Coverage, IntrinsicsOptions, IntrinsicsReport, IntrinsicsStdDev, Residual, ViewReport,
+    ViewStatus, calibrate_intrinsics, describe_board, rms_limit_px,
 };
 pub use source::{FrameSource, FrameVisitor, ImageFolder, RecordingStream};
