@@ -706,7 +706,7 @@ fn residuals_of(
     board: &Board,
     views: &[BoardView],
     f: &Fit,
-) -> Result<Vec<(Point2<f64>, Vector2<f64>)>, CalibrationError> {
+) -> Result<Vec<Residual>, CalibrationError> {
     let mut out = Vec::new();
     for (k, v) in views.iter().enumerate() {
         let projected = project_board(board, v, &f.intrinsics, &f.rvecs[k], &f.tvecs[k]);
