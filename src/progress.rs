@@ -18,3 +18,14 @@ pub fn bar(total: u64, message: &str, unit: &str, hidden: bool) -> ProgressBar {
     bar.set_message(message.to_owned());
     bar
 }
+
+/// Turns `bar` into a spinner with `message`, for the part of a job whose length is unknown
+/// (a fit after a scan).
+pub fn busy(bar: &ProgressBar, message: &str) {
+    bar.set_style(
+        ProgressStyle::with_template("{msg:24} {spinner} {elapsed}")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+    );
+    bar.set_message(message.to_owned());
+    bar.enable_steady_tick(std::time::Duration::from_millis(120));
+}

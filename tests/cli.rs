@@ -979,7 +979,7 @@ fn inspect_png_of_a_frame_set_past_the_end_fails_naming_it() {
 fn demo_records_a_take_and_prints_its_row() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
-    let mut args: Vec<&OsStr> = ["demo", "--takes", "1", "--fps", "2"]
+    let mut args: Vec<&OsStr> = ["demo", "--takes", "1", "--fps", "2", "--board-poses", "12"]
         .map(OsStr::new)
         .to_vec();
     args.extend([OsStr::new("--out"), out.as_os_str()]);
@@ -989,6 +989,10 @@ fn demo_records_a_take_and_prints_its_row() {
         .find(|l| l.contains("microwave-0001_take001.mcap"))
         .unwrap_or_else(|| panic!("no row for the take in:\n{stdout}"));
     assert!(stdout.contains("TAKE"), "{stdout}");
+    // The rig is calibrated from a board take first, and the file loads.
+    assert!(stdout.contains("cam1_from_cam0"), "{stdout}");
+    let rig = pokenet_calibration::load_rig(&out.join("calibration/rig.yaml")).unwrap();
+    assert_eq!(rig.cameras.len(), 3);
     let takes = out.join("takes");
     assert_eq!(
         file_names(&takes),

@@ -152,6 +152,16 @@ impl Detector {
             BoardKind::Chessboard => self.detect_chessboard(&mat)?,
         };
         if let Some(view) = &mut detection.view {
+            // A chessboard is found whole and ordered, or not at all; only ChArUco's interpolated
+            // corners can stray. (A homography does not model lens distortion, so on a chessboard
+            // it would throw away good edge corners of a wide lens.)
+            if self.board.kind == BoardKind::Charuco {
+                remove_stray_corners(&self.board, view)?;
+            }
+            if view.corners.len() < self.min_corners {
+                detection.view = None;
+                return Ok(detection);
+            }
             view.source = source.to_owned();
             view.index = index;
             view.timestamp_ns = timestamp_ns;
@@ -365,4 +375,67 @@ fn sharpness(mat: &Mat, corners: &[(u32, Point2<f64>)]) -> Result<f64, Calibrati
         .map_err(CalibrationError::cv("meanStdDev"))?;
     let s = *std.at::<f64>(0).map_err(CalibrationError::cv("Mat::at"))?;
     Ok(s * s)
+}
+
+/// Drops corners that do not fit the board's plane: a homography from board to image, fitted
+/// with RANSAC, must reach every corner within a quarter of a square (lens distortion bends the
+/// rows by far less over a board; a corner given the wrong id by a misread marker is a square or
+/// more away).
+fn remove_stray_corners(board: &Board, view: &mut BoardView) -> Result<(), CalibrationError> {
+    if view.corners.len() < 8 {
+        return Ok(());
+    }
+    let grid = board.inner_corners();
+    let src: Vector<Point2f> = view
+        .corners
+        .iter()
+        .map(|(id, _)| {
+            let p = grid[*id as usize];
+            Point2f::new(p.x as f32, p.y as f32)
+        })
+        .collect();
+    let dst: Vector<Point2f> = view
+        .corners
+        .iter()
+        .map(|(_, p)| Point2f::new(p.x as f32, p.y as f32))
+        .collect();
+    // The image size of a square, from neighbouring corners.
+    let by_id: std::collections::BTreeMap<u32, Point2<f64>> =
+        view.corners.iter().copied().collect();
+    let (nx, _) = board.inner_corners_xy();
+    let mut sides: Vec<f64> = view
+        .corners
+        .iter()
+        .filter_map(|(id, p)| {
+            by_id
+                .get(&(id + 1))
+                .filter(|_| (id + 1) % nx != 0)
+                .map(|q| (p - q).norm())
+        })
+        .collect();
+    sides.sort_by(f64::total_cmp);
+    let Some(&square_px) = sides.get(sides.len() / 2) else {
+        return Ok(());
+    };
+    let mut mask = Mat::default();
+    let h = opencv::calib3d::find_homography(
+        &src,
+        &dst,
+        &mut mask,
+        opencv::calib3d::RANSAC,
+        (0.25 * square_px).max(2.0),
+    )
+    .map_err(CalibrationError::cv("findHomography"))?;
+    if h.empty() || mask.total() != view.corners.len() {
+        return Ok(());
+    }
+    let keep: Vec<bool> = (0..view.corners.len() as i32)
+        .map(|i| mask.at::<u8>(i).copied().unwrap_or(1) != 0)
+        .collect();
+    let mut i = 0;
+    view.corners.retain(|_| {
+        i += 1;
+        keep[i - 1]
+    });
+    Ok(())
 }

@@ -37,12 +37,18 @@ pub struct IntrinsicsOptions {
     pub duplicate_fraction: f64,
     /// Grid `[columns, rows]` used to measure image coverage.
     pub grid: [u32; 2],
+    /// A view whose corners moved more than this (px) since the neighbouring frame is
+    /// moving; rig calibration uses still views only (the cameras' clocks differ).
+    pub still_px: f64,
+    /// Also leave moving views out of the intrinsics (for rolling-shutter cameras; blurred
+    /// views are left out anyway).
+    pub reject_moving: bool,
 }
 
 impl Default for IntrinsicsOptions {
     fn default() -> Self {
         Self {
-            max_views: 40,
+            max_views: 80,
             min_views: 6,
             fix_aspect_ratio: false,
             zero_tangent: false,
@@ -51,6 +57,8 @@ impl Default for IntrinsicsOptions {
             blur_fraction: 0.35,
             duplicate_fraction: 0.01,
             grid: [8, 6],
+            still_px: 1.0,
+            reject_moving: false,
         }
     }
 }
@@ -65,6 +73,9 @@ pub enum ViewStatus {
     TooFewCorners,
     /// Motion or focus blur.
     Blurred,
+    /// The board was moving: its corners moved more than `still_px` from the neighbouring
+    /// frame (unsafe with rolling shutters and between unsynchronised cameras).
+    Moving,
     /// Nearly the same as a view already chosen.
     Duplicate,
     /// Adds little coverage; left out to keep the calibration to `max_views`.
@@ -108,7 +119,7 @@ pub struct IntrinsicsStdDev {
 }
 
 /// How well the used corners cover the image.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Coverage {
     /// The grid `[columns, rows]`.
     pub grid: [u32; 2],
@@ -297,6 +308,11 @@ pub(crate) fn fit(
     )
     .map_err(CalibrationError::cv("calibrateCamera"))?;
     let intrinsics = mat_to_intrinsics(&k, &d, size)?;
+    if let Some(why) = implausible(&intrinsics, rms) {
+        return Err(CalibrationError::InvalidInput(format!(
+            "the calibration did not converge ({why}); the views may lack perspective: tilt the board more"
+        )));
+    }
     let sd = |i: i32| std_in.at::<f64>(i).copied().unwrap_or(f64::NAN);
     Ok(Fit {
         intrinsics,
@@ -314,6 +330,94 @@ pub(crate) fn fit(
             distortion: [sd(4), sd(5), sd(6), sd(7), sd(8)],
         },
     })
+}
+
+/// Why a fitted camera cannot be right, if it cannot.
+fn implausible(k: &CameraIntrinsics, rms: f64) -> Option<String> {
+    let (w, h) = (f64::from(k.width_px), f64::from(k.height_px));
+    if !rms.is_finite() || rms > 5.0 {
+        return Some(format!("RMS {rms:.1} px"));
+    }
+    if !(k.fx > 0.1 * w && k.fx < 20.0 * w && k.fy > 0.1 * w && k.fy < 20.0 * w)
+        || (k.fx / k.fy - 1.0).abs() > 0.2
+    {
+        return Some(format!(
+            "focal lengths {:.1}, {:.1} px for a {w}-pixel-wide image",
+            k.fx, k.fy
+        ));
+    }
+    if !(k.cx > 0.1 * w && k.cx < 0.9 * w && k.cy > 0.1 * h && k.cy < 0.9 * h) {
+        return Some(format!(
+            "principal point ({:.1}, {:.1}) far from the centre",
+            k.cx, k.cy
+        ));
+    }
+    None
+}
+
+/// The best plausible fit from several starting models.
+fn first_fit(
+    board: &Board,
+    views: &[&BoardView],
+    size: (u32, u32),
+    options: &IntrinsicsOptions,
+) -> Result<Fit, CalibrationError> {
+    let (w, h) = (f64::from(size.0), f64::from(size.1));
+    let mut starts: Vec<Option<CameraIntrinsics>> = vec![None];
+    if let Ok(k) = initial_guess(board, views, size, options) {
+        starts.push(Some(k));
+    }
+    for f in [0.5, 0.8, 1.2, 2.0] {
+        if let Ok(k) = CameraIntrinsics::new(
+            size.0,
+            size.1,
+            f * w,
+            f * w,
+            (w - 1.0) / 2.0,
+            (h - 1.0) / 2.0,
+            BrownConrady::none(),
+        ) {
+            starts.push(Some(k));
+        }
+    }
+    let mut best: Option<Fit> = None;
+    let mut last_error = None;
+    for start in starts {
+        match fit(board, views, size, options, start.as_ref()) {
+            Ok(f) if best.as_ref().is_none_or(|b| f.rms < b.rms) => best = Some(f),
+            Ok(_) => {}
+            Err(e) => last_error = Some(e),
+        }
+    }
+    best.ok_or_else(|| {
+        last_error
+            .unwrap_or_else(|| CalibrationError::InvalidInput("no calibration converged".into()))
+    })
+}
+
+/// A camera matrix from the views' homographies (OpenCV's `initCameraMatrix2D`), no
+/// distortion.
+fn initial_guess(
+    board: &Board,
+    views: &[&BoardView],
+    size: (u32, u32),
+    options: &IntrinsicsOptions,
+) -> Result<CameraIntrinsics, CalibrationError> {
+    let obj: Vector<Vector<Point3f>> = views.iter().map(|v| object_points(board, v)).collect();
+    let img: Vector<Vector<Point2f>> = views.iter().map(|v| image_points(v)).collect();
+    let aspect = if options.fix_aspect_ratio { 1.0 } else { 0.0 };
+    let k = opencv::calib3d::init_camera_matrix_2d(
+        &obj,
+        &img,
+        Size::new(size.0 as i32, size.1 as i32),
+        aspect,
+    )
+    .map_err(CalibrationError::cv("initCameraMatrix2D"))?;
+    let d = Mat::zeros(1, 5, opencv::core::CV_64F)
+        .map_err(CalibrationError::cv("Mat::zeros"))?
+        .to_mat()
+        .map_err(CalibrationError::cv("Mat::zeros"))?;
+    mat_to_intrinsics(&k, &d, size)
 }
 
 /// Tilt of a view: the angle between the board normal and the optical axis, and the direction
@@ -360,6 +464,84 @@ fn displacement(a: &BoardView, b: &BoardView) -> Option<f64> {
         .then(|| d.iter().sum::<f64>() / d.len() as f64)
 }
 
+/// Every board view found in a source, with what is needed to diagnose a failure.
+#[derive(Debug, Clone, Default)]
+pub struct Scan {
+    /// Frames searched.
+    pub frames: usize,
+    /// Image size.
+    pub size: (u32, u32),
+    /// Views with enough corners.
+    pub views: Vec<BoardView>,
+    /// Up to 50 detections with at least 4 markers (ChArUco), kept for the layout check.
+    pub evidence: Vec<Detection>,
+}
+
+impl Scan {
+    /// Adds one frame's detection.
+    pub fn add(&mut self, size: (u32, u32), detection: Detection) {
+        self.frames += 1;
+        if self.size == (0, 0) {
+            self.size = size;
+        }
+        if detection.marker_ids.len() >= 4 && self.evidence.len() < 50 {
+            self.evidence.push(detection.clone());
+        }
+        if let Some(view) = detection.view {
+            self.views.push(view);
+        }
+    }
+}
+
+/// Detects the board in every frame of `source`.
+pub fn scan_source(
+    source: &dyn FrameSource,
+    detector: &Detector,
+    progress: &dyn Fn(usize),
+) -> Result<Scan, CalibrationError> {
+    let mut scan = Scan::default();
+    source.visit(None, &mut |index, name, ts, image| {
+        let d = detector.detect(&image, name, index, ts, None)?;
+        scan.add((image.width, image.height), d);
+        progress(scan.frames);
+        Ok(())
+    })?;
+    if scan.frames == 0 {
+        return Err(CalibrationError::InvalidInput(format!(
+            "no frames in {}",
+            source.describe()
+        )));
+    }
+    Ok(scan)
+}
+
+/// Detects the board again in the frames `wanted` (by index), through a lens model.
+pub fn redetect(
+    source: &dyn FrameSource,
+    detector: &Detector,
+    wanted: &BTreeSet<usize>,
+    camera: &CameraIntrinsics,
+) -> Result<BTreeMap<usize, BoardView>, CalibrationError> {
+    let mut out = BTreeMap::new();
+    source.visit(
+        Some(wanted),
+        &mut |index, name, ts, image: GreyImage<'_>| {
+            if let Some(v) = detector.detect(&image, name, index, ts, Some(camera))?.view {
+                out.insert(index, v);
+            }
+            Ok(())
+        },
+    )?;
+    Ok(out)
+}
+
+/// Re-detects views through a first lens model: `(frame indices, model) → views by index`.
+pub type Redetect<'a> = dyn FnMut(
+        &BTreeSet<usize>,
+        &CameraIntrinsics,
+    ) -> Result<BTreeMap<usize, BoardView>, CalibrationError>
+    + 'a;
+
 /// Calibrates the intrinsics of `camera` from the board views in `source`.
 pub fn calibrate_intrinsics(
     source: &dyn FrameSource,
@@ -370,38 +552,62 @@ pub fn calibrate_intrinsics(
 ) -> Result<IntrinsicsReport, CalibrationError> {
     let detector = Detector::new(board)?;
     let source_name = source.describe();
-    let mut frames = 0;
-    let mut size: Option<(u32, u32)> = None;
-    let mut detections: Vec<Detection> = Vec::new();
-    let mut marker_evidence: Vec<Detection> = Vec::new();
-    source.visit(None, &mut |index, name, ts, image| {
-        frames += 1;
-        size.get_or_insert((image.width, image.height));
-        let d = detector.detect(&image, name, index, ts, None)?;
-        progress(frames);
-        if d.view.is_some() {
-            detections.push(Detection {
-                marker_ids: Vec::new(),
-                marker_corners: Vec::new(),
-                ..d.clone()
-            });
-        }
-        if d.marker_ids.len() >= 4 && marker_evidence.len() < 50 {
-            marker_evidence.push(d);
-        }
-        Ok(())
-    })?;
-    let size =
-        size.ok_or_else(|| CalibrationError::InvalidInput(format!("no frames in {source_name}")))?;
-    check_layout(board, &marker_evidence, &source_name)?;
-    let all_views: Vec<BoardView> = detections.into_iter().filter_map(|d| d.view).collect();
-    if all_views.is_empty() {
+    let scan = scan_source(source, &detector, progress)?;
+    check_layout(board, &scan.evidence, &source_name)?;
+    if scan.views.is_empty() {
         return Err(diagnose_no_board(
             source,
             board,
-            &marker_evidence,
+            &scan.evidence,
             &source_name,
+            &BTreeSet::new(),
         ));
+    }
+    // A chessboard found in few frames may be the wrong size: OpenCV now and then finds a
+    // pattern of the wrong size in a larger board.
+    if board.kind == BoardKind::Chessboard && scan.views.len() * 4 < scan.frames {
+        let found: BTreeSet<usize> = scan.views.iter().map(|v| v.index).collect();
+        let e = diagnose_no_board(source, board, &scan.evidence, &source_name, &found);
+        if matches!(e, CalibrationError::BoardMismatch { .. }) {
+            return Err(e);
+        }
+    }
+    let mut again =
+        |wanted: &BTreeSet<usize>, k: &CameraIntrinsics| redetect(source, &detector, wanted, k);
+    calibrate_views(
+        camera,
+        board,
+        &detector,
+        scan,
+        options,
+        &source_name,
+        &mut again,
+    )
+}
+
+/// Calibrates from views already detected: selection, `calibrateCamera`, outliers and (for
+/// ChArUco) a second detection through `again`.
+pub fn calibrate_views(
+    camera: &str,
+    board: &Board,
+    detector: &Detector,
+    scan: Scan,
+    options: &IntrinsicsOptions,
+    source_name: &str,
+    again: &mut Redetect<'_>,
+) -> Result<IntrinsicsReport, CalibrationError> {
+    let source_name = source_name.to_owned();
+    let Scan {
+        frames,
+        size,
+        views: all_views,
+        ..
+    } = scan;
+    if all_views.is_empty() {
+        return Err(CalibrationError::NoBoardFound {
+            board: describe_board(board),
+            source_name,
+        });
     }
     let mut status: Vec<ViewStatus> = vec![ViewStatus::Used; all_views.len()];
     for (s, v) in status.iter_mut().zip(&all_views) {
@@ -416,6 +622,15 @@ pub fn calibrate_intrinsics(
     for (s, v) in status.iter_mut().zip(&all_views) {
         if *s == ViewStatus::Used && v.sharpness < options.blur_fraction * median_sharpness {
             *s = ViewStatus::Blurred;
+        }
+    }
+    // Motion: compared with the neighbouring frames' views.
+    for (s, m) in status.iter_mut().zip(motion_px(&all_views)) {
+        if options.reject_moving
+            && *s == ViewStatus::Used
+            && m.is_some_and(|m| m > options.still_px)
+        {
+            *s = ViewStatus::Moving;
         }
     }
     // Near-duplicates, in order: the board held still gives many copies of one view.
@@ -447,10 +662,14 @@ pub fn calibrate_intrinsics(
     }
     // Selection: a first calibration on a coverage-greedy subset gives every view's tilt; then
     // views are chosen for new image cells and new tilts.
+    // A first model, started from several focal lengths (OpenCV's closed-form start from
+    // homographies fails on unlucky view sets): the lowest RMS that is plausible wins, and every
+    // later fit starts from it.
+    let first = greedy(&kept, &all_views, size, options, &BTreeMap::new());
+    let first_refs: Vec<&BoardView> = first.iter().map(|&i| &all_views[i]).collect();
+    let prelim = first_fit(board, &first_refs, size, options)?;
+    let start = prelim.intrinsics;
     let selected = if kept.len() > options.max_views {
-        let first = greedy(&kept, &all_views, size, options, &BTreeMap::new());
-        let refs: Vec<&BoardView> = first.iter().map(|&i| &all_views[i]).collect();
-        let prelim = fit(board, &refs, size, options, None)?;
         let tilts = tilts_of(board, &kept, &all_views, &prelim.intrinsics)?;
         greedy(&kept, &all_views, size, options, &tilts)
     } else {
@@ -469,23 +688,13 @@ pub fn calibrate_intrinsics(
         &mut status,
         size,
         options,
-        None,
+        Some(&start),
         &source_name,
     )?;
     // ChArUco: detect the chosen views again, interpolating corners through the lens model.
     if board.kind == BoardKind::Charuco {
         let wanted: BTreeSet<usize> = used.iter().map(|&i| views[i].index).collect();
-        let mut redetected: BTreeMap<usize, BoardView> = BTreeMap::new();
-        source.visit(
-            Some(&wanted),
-            &mut |index, name, ts, image: GreyImage<'_>| {
-                let d = detector.detect(&image, name, index, ts, Some(&fitted.intrinsics))?;
-                if let Some(v) = d.view {
-                    redetected.insert(index, v);
-                }
-                Ok(())
-            },
-        )?;
+        let mut redetected = again(&wanted, &fitted.intrinsics)?;
         for &i in &used {
             if let Some(v) = redetected.remove(&views[i].index) {
                 views[i] = v;
@@ -553,11 +762,30 @@ pub fn calibrate_intrinsics(
 fn why_not(status: &[ViewStatus]) -> String {
     let count = |s| status.iter().filter(|x| **x == s).count();
     format!(
-        "{} with too few corners, {} blurred, {} near-duplicates; move the board to new places and angles",
+        "{} with too few corners, {} blurred, {} moving, {} near-duplicates; hold the board still at new places and angles",
         count(ViewStatus::TooFewCorners),
         count(ViewStatus::Blurred),
+        count(ViewStatus::Moving),
         count(ViewStatus::Duplicate)
     )
+}
+
+/// Per view, how far its corners moved (mean, px) from the view of the previous or next frame,
+/// whichever is smaller; `None` without a neighbouring view.
+#[must_use]
+pub fn motion_px(views: &[BoardView]) -> Vec<Option<f64>> {
+    let by_index: BTreeMap<usize, &BoardView> = views.iter().map(|v| (v.index, v)).collect();
+    views
+        .iter()
+        .map(|v| {
+            [v.index.checked_sub(1), v.index.checked_add(1)]
+                .into_iter()
+                .flatten()
+                .filter_map(|i| by_index.get(&i))
+                .filter_map(|n| displacement(v, n))
+                .reduce(f64::min)
+        })
+        .collect()
 }
 
 /// The tilt bin of every view in `kept` under a preliminary model.
@@ -901,13 +1129,17 @@ fn check_layout(
     let Some(ours) = fit_error(board)? else {
         return Ok(());
     };
-    if ours > 0.05 {
+    // A right layout fits to a few per cent of a marker (lens distortion bends the rows); a
+    // wrong one puts markers squares away.
+    if ours > 0.2 {
         let swapped = Board {
             squares_x: board.squares_y,
             squares_y: board.squares_x,
             ..board.clone()
         };
-        if swapped.validate().is_ok() && fit_error(&swapped)?.is_some_and(|e| e < 0.02) {
+        if swapped.validate().is_ok()
+            && fit_error(&swapped)?.is_some_and(|e| e < 0.2 && e < 0.5 * ours)
+        {
             return Err(mismatch(format!(
                 "squares_x and squares_y look swapped: the markers fit a {}x{} board, not {}x{}",
                 board.squares_y, board.squares_x, board.squares_x, board.squares_y
@@ -929,13 +1161,21 @@ fn diagnose_no_board(
     board: &Board,
     evidence: &[Detection],
     source_name: &str,
+    found_ours: &BTreeSet<usize>,
 ) -> CalibrationError {
     let describe = describe_board(board);
     let mismatch = |reason: String| CalibrationError::BoardMismatch {
         reason,
         source_name: source_name.to_owned(),
     };
-    let probe: BTreeSet<usize> = (0..200).step_by(10).collect();
+    // Up to 20 frames spread over the source.
+    let probe: BTreeSet<usize> = match source.len_hint() {
+        Some(n) if n <= 20 => (0..n).collect(),
+        Some(n) => (0..20).map(|i| i * n / 20).collect(),
+        None => (0..200).step_by(10).collect(),
+    };
+    // Another layout counts when it is seen in more probed frames than ours.
+    let ours = probe.intersection(found_ours).count();
     match board.kind {
         BoardKind::Charuco if evidence.is_empty() => {
             for name in dictionary_names() {
@@ -961,7 +1201,7 @@ fn diagnose_no_board(
                     }
                     Ok(())
                 });
-                if found >= 4 {
+                if found >= 4 && ours == 0 {
                     return mismatch(format!(
                         "no {} markers are seen but {found} {name} markers are: set `dictionary: {name}`",
                         board.dictionary.as_deref().unwrap_or("?")
@@ -996,9 +1236,17 @@ fn diagnose_no_board(
                     }
                     Ok(())
                 });
-                if found > 0 {
+                if found > 2 * ours {
+                    let seen = if ours == 0 {
+                        format!("no {sx}x{sy}-square chessboard is seen")
+                    } else {
+                        format!(
+                            "a {sx}x{sy}-square chessboard is seen in only {ours} of {} frames checked",
+                            probe.len()
+                        )
+                    };
                     return mismatch(format!(
-                        "no {sx}x{sy}-square chessboard is seen, but a {x}x{y}-square one ({}x{} inner corners) is: fix squares_x and squares_y",
+                        "{seen}, but a {x}x{y}-square one ({}x{} inner corners) is seen in {found}: fix squares_x and squares_y",
                         x - 1,
                         y - 1
                     ));

@@ -19,6 +19,10 @@ pub type FrameVisitor<'f> =
 pub trait FrameSource {
     /// Names the images for messages (`take.mcap, stream cam0`).
     fn describe(&self) -> String;
+    /// How many frames there are, when known before reading them (for progress bars).
+    fn len_hint(&self) -> Option<usize> {
+        None
+    }
     /// Visits the frames in order; with `only`, just those indices (a second pass).
     fn visit(
         &self,
@@ -90,6 +94,10 @@ impl ImageFolder {
 impl FrameSource for ImageFolder {
     fn describe(&self) -> String {
         self.label.clone()
+    }
+
+    fn len_hint(&self) -> Option<usize> {
+        Some(self.files.len())
     }
 
     fn visit(
@@ -181,6 +189,11 @@ impl RecordingStream {
 impl FrameSource for RecordingStream {
     fn describe(&self) -> String {
         format!("{}, stream {}", self.take.path().display(), self.stream)
+    }
+
+    fn len_hint(&self) -> Option<usize> {
+        let info = self.take.stream(&self.stream).ok()?;
+        usize::try_from(info.frame_count).ok()
     }
 
     fn visit(

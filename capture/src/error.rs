@@ -3,8 +3,8 @@ use std::path::{Path, PathBuf};
 use pokenet_geom::{GeomError, StreamKind};
 use thiserror::Error;
 
-/// Everything that can go wrong writing, reading or inspecting a take, or loading an object
-/// description.
+/// Everything that can go wrong writing, reading, inspecting, recording or recovering a take, or
+/// loading an object description or a rig.
 ///
 /// Every variant that concerns a file carries its path and names it last in the message
 /// (`… in take.mcap`), so a message stays readable when a caller prefixes context.
@@ -157,6 +157,67 @@ pub enum CaptureError {
         /// The rule it breaks.
         reason: String,
     },
+    /// A camera source that does not parse (`pokenet capture record --camera …`).
+    #[error("invalid camera source {spec:?}: {reason}")]
+    BadSource {
+        /// The source as given.
+        spec: String,
+        /// What is wrong, and what would be right.
+        reason: String,
+    },
+    /// A camera that cannot be opened, does not deliver what was asked for, or fails while
+    /// recording; `camera` is its source as given (`0`, `/dev/video2`, `file:left.mp4`).
+    #[error("{reason} (camera {camera})")]
+    Camera {
+        /// The camera's source.
+        camera: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// An `OpenCV` call failed.
+    #[error("OpenCV failed: {what}")]
+    OpenCv {
+        /// What was being done.
+        what: String,
+        /// `OpenCV`'s error.
+        #[source]
+        source: opencv::Error,
+    },
+    /// The live view (a Foxglove WebSocket server) could not start.
+    #[error("cannot start the live view on port {port}")]
+    LiveView {
+        /// The port asked for.
+        port: u16,
+        /// The server's error.
+        #[source]
+        source: foxglove::FoxgloveError,
+    },
+    /// A recording stopped because writing failed (a full disk, a removed drive). Everything
+    /// flushed before the failure stays readable in the `.partial` file, which
+    /// [`recover`](crate::recover) turns into a finished take.
+    #[error(
+        "recording stopped after {frames_written} frames: writing failed; the frames flushed \
+         before the failure stay readable in {}",
+        partial.display()
+    )]
+    Recording {
+        /// Frames written before the failure.
+        frames_written: u64,
+        /// The unfinished file.
+        partial: PathBuf,
+        /// The write error.
+        #[source]
+        source: Box<CaptureError>,
+    },
+    /// A rig file does not parse.
+    #[error("cannot parse rig file {}", path.display())]
+    RigFile {
+        /// The file.
+        path: PathBuf,
+        /// The parser's error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 fn in_path(path: Option<&Path>) -> String {
@@ -184,6 +245,18 @@ impl CaptureError {
 
     pub(crate) fn invalid(what: impl Into<String>) -> Self {
         Self::InvalidInput { what: what.into() }
+    }
+
+    pub(crate) fn camera(camera: &str, reason: impl Into<String>) -> Self {
+        Self::Camera {
+            camera: camera.to_owned(),
+            reason: reason.into(),
+        }
+    }
+
+    pub(crate) fn opencv(what: impl Into<String>) -> impl FnOnce(opencv::Error) -> Self {
+        let what = what.into();
+        move |source| Self::OpenCv { what, source }
     }
 
     /// Whether this error reports a truncated file (the frames before it were complete).

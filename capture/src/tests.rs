@@ -1071,3 +1071,418 @@ fn zero_chunk_crc(bytes: &mut [u8], offset: usize) {
     }
     panic!("no chunk holds byte {offset}");
 }
+
+// Recovery of unfinished and damaged takes.
+
+fn recover_into(dir: &Path, input: &Path) -> (RecoverReport, Vec<Frame>) {
+    let out = dir.join("recovered.mcap");
+    let report = recover(input, &out, &RecoverOptions::default()).unwrap();
+    assert!(out.exists() && !partial_path(&out).exists());
+    let take = Take::open(&out).unwrap();
+    assert!(take.has_summary());
+    let frames: Vec<Frame> = take.frames().map(Result::unwrap).collect();
+    (report, frames)
+}
+
+#[test]
+fn recovering_a_finished_take_loses_nothing() {
+    let options = WriterOptions {
+        compression: ChunkCompression::Lz4,
+        chunk_size_bytes: 16 * 1024,
+        color_encoding: ColorEncoding::Rgb8,
+    };
+    let (dir, bytes, src) = take_bytes(&options, 10);
+    let path = write_file(dir.path(), "in.mcap", &bytes);
+    let (report, frames) = recover_into(dir.path(), &path);
+    assert!(report.input_complete, "{report:?}");
+    assert_eq!(frames.len(), src.len());
+    for (got, want) in frames.iter().zip(&src) {
+        assert_eq!(got, &expected(want, ColorEncoding::Rgb8));
+    }
+    assert_eq!(report.chunks_skipped, 0);
+    assert_eq!(report.attachments, 1);
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+    let take = Take::open(dir.path().join("recovered.mcap")).unwrap();
+    assert_eq!(take.session(), &session());
+    assert_rig_eq(take.rig(), &rig());
+    assert!(take.metadata().contains_key(RECOVERY_METADATA_NAME));
+    assert_eq!(take.attachment("cabinet-017.yaml").unwrap(), YAML);
+}
+
+#[test]
+fn recovering_a_cut_take_keeps_every_complete_frame_and_salvages_the_cut_chunk() {
+    for compression in [
+        ChunkCompression::None,
+        ChunkCompression::Lz4,
+        ChunkCompression::Zstd { level: 1 },
+    ] {
+        // Chunks of several hundred KiB hold many frames (and several zstd blocks), so a cut
+        // falls inside a chunk with complete frames before it.
+        let options = WriterOptions {
+            compression,
+            chunk_size_bytes: 400 * 1024,
+            color_encoding: ColorEncoding::Rgb8,
+        };
+        let (dir, bytes, src) = take_bytes(&options, 90);
+        let len = bytes.len();
+        let mut salvaged_any = false;
+        for k in 1..12 {
+            let cut = len * k / 12;
+            let path = write_file(dir.path(), "cut.mcap", &bytes[..cut]);
+            let Ok(take) = Take::open(&path) else {
+                continue;
+            };
+            let readable = take.frames().filter(Result::is_ok).count();
+            let (report, frames) = recover_into(dir.path(), &path);
+            assert!(!report.input_complete);
+            assert!(
+                frames.len() >= readable,
+                "{compression:?} cut {cut}: {} < {readable}",
+                frames.len()
+            );
+            // What is recovered is a prefix of what was written, exactly.
+            for (got, want) in frames.iter().zip(&src) {
+                assert_eq!(got, &expected(want, ColorEncoding::Rgb8), "cut {cut}");
+            }
+            let per_stream: u64 = report.streams.iter().map(|s| s.frames).sum();
+            assert_eq!(per_stream, frames.len() as u64);
+            if report.salvaged_messages > 0 {
+                salvaged_any = true;
+                assert!(frames.len() > readable, "{report:?}");
+            }
+            assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+        }
+        assert!(salvaged_any, "{compression:?}: no cut chunk was salvaged");
+    }
+}
+
+#[test]
+fn recovery_skips_a_chunk_whose_crc_fails_and_keeps_the_rest() {
+    let options = WriterOptions {
+        compression: ChunkCompression::None,
+        chunk_size_bytes: 16 * 1024,
+        color_encoding: ColorEncoding::Rgb8,
+    };
+    let (dir, mut bytes, src) = take_bytes(&options, 12);
+    // A pixel byte in the middle of the file: its chunk's CRC fails.
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x55;
+    let path = write_file(dir.path(), "bad.mcap", &bytes);
+    let (report, frames) = recover_into(dir.path(), &path);
+    assert_eq!(report.chunks_skipped, 1, "{report:?}");
+    // One chunk's frames (a chunk holds a few periods) are lost, no more.
+    assert!(
+        frames.len() < src.len() && frames.len() + 8 >= src.len(),
+        "{}",
+        frames.len()
+    );
+    // Frames after the bad chunk are there.
+    let last = frames.last().unwrap();
+    assert_eq!(last, &expected(src.last().unwrap(), ColorEncoding::Rgb8));
+    // Never a frame of the damaged chunk: every recovered frame is one that was written.
+    for f in &frames {
+        let want = src
+            .iter()
+            .find(|s| s.t == f.timestamp_ns && s.stream == f.stream)
+            .unwrap();
+        assert_eq!(f, &expected(want, ColorEncoding::Rgb8));
+    }
+    assert!(!report.warnings.is_empty());
+}
+
+#[test]
+fn recovery_resynchronises_after_garbage() {
+    let options = WriterOptions {
+        compression: ChunkCompression::Zstd { level: 1 },
+        chunk_size_bytes: 16 * 1024,
+        color_encoding: ColorEncoding::Mono8,
+    };
+    let (dir, bytes, src) = take_bytes(&options, 12);
+    // Overwrite a stretch in the middle with garbage (a torn write).
+    let mut damaged = bytes.clone();
+    let mid = damaged.len() / 2;
+    for (i, b) in damaged[mid..mid + 3000].iter_mut().enumerate() {
+        *b = u8::try_from(i % 251).unwrap() ^ 0xA7;
+    }
+    let path = write_file(dir.path(), "torn.mcap", &damaged);
+    let (report, frames) = recover_into(dir.path(), &path);
+    assert!(report.unusable_bytes >= 3000, "{report:?}");
+    assert!(frames.len() > src.len() / 2, "{}", frames.len());
+    assert_eq!(
+        frames.last().unwrap(),
+        &expected(src.last().unwrap(), ColorEncoding::Mono8)
+    );
+}
+
+#[test]
+fn recovery_refuses_what_is_not_a_take() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_file(dir.path(), "x.mcap", b"hello world, not an mcap");
+    let e = recover(&path, dir.path().join("y.mcap"), &RecoverOptions::default()).unwrap_err();
+    assert!(e.to_string().ends_with("x.mcap"), "{e}");
+    let path = write_file(dir.path(), "z.mcap", mcap::MAGIC);
+    let e = recover(&path, &path, &RecoverOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("z.mcap"), "{e}");
+    assert!(!dir.path().join("y.mcap").exists());
+}
+
+// Recording from (synthetic) cameras.
+
+fn open_cameras(specs: &[&str]) -> Vec<Camera> {
+    specs
+        .iter()
+        .map(|s| Camera::open(&s.parse().unwrap()).unwrap())
+        .collect()
+}
+
+fn record_for(
+    dir: &Path,
+    specs: &[&str],
+    options: &RecordOptions,
+    object: Option<&ObjectDescription>,
+) -> (RecordReport, Take) {
+    let cameras = open_cameras(specs);
+    let infos: Vec<CameraInfo> = cameras.iter().map(|c| c.info().clone()).collect();
+    let (rig, streams) = nominal_rig(&infos).unwrap();
+    let mut session = SessionMetadata::new("obj", "cabinet", "alex", 1, NOMINAL_RIG_ID);
+    session
+        .extra
+        .insert(META_CALIBRATED.to_owned(), "false".to_owned());
+    let path = dir.join("take.mcap");
+    let writer = TakeWriter::create(&path, &WriterOptions::default(), &session, &rig).unwrap();
+    let cams = cameras
+        .into_iter()
+        .zip(streams)
+        .map(|(camera, s)| RecordCamera {
+            camera,
+            color_stream: s.color,
+            depth_stream: s.depth,
+        })
+        .collect();
+    let rec = Recorder::start(writer, cams, options, object, None).unwrap();
+    while !rec.is_done() {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let _ = rec.status();
+    }
+    let report = rec.finish().unwrap();
+    assert_eq!(report.written.path, path);
+    let take = Take::open(&path).unwrap();
+    (report, take)
+}
+
+fn headers(take: &Take, stream: &str) -> Vec<(u64, u32)> {
+    take.frames()
+        .map(Result::unwrap)
+        .filter(|f| f.stream == stream)
+        .map(|f| (f.timestamp_ns, f.sequence))
+        .collect()
+}
+
+fn seconds(s: f64) -> Option<std::time::Duration> {
+    Some(std::time::Duration::from_secs_f64(s))
+}
+
+#[test]
+fn paced_cameras_deliver_at_their_rate() {
+    let dir = tempfile::tempdir().unwrap();
+    let options = RecordOptions {
+        max_duration: seconds(1.0),
+        ..RecordOptions::default()
+    };
+    let (report, take) = record_for(
+        dir.path(),
+        &["synthetic:64x48?fps=30", "synthetic:32x24?depth&fps=15"],
+        &options,
+        None,
+    );
+    let names: Vec<&str> = take.streams().iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["cam0", "cam1_depth"]);
+    assert_eq!(take.session().extra[META_CALIBRATED], "false");
+    for (stream, fps) in [("cam0", 30.0), ("cam1_depth", 15.0)] {
+        let h = headers(&take, stream);
+        #[allow(clippy::cast_precision_loss)]
+        let n = h.len() as f64;
+        assert!(
+            (n - fps).abs() <= 3.0,
+            "{stream}: {n} frames in 1 s at {fps} fps"
+        );
+        for w in h.windows(2) {
+            assert!(w[1].0 > w[0].0, "{stream}: timestamps increase");
+            assert_eq!(w[1].1, w[0].1 + 1, "{stream}: no sequence gap");
+        }
+        let r = report.streams.iter().find(|s| s.name == stream).unwrap();
+        assert_eq!(r.dropped_queue + r.dropped_source, 0, "{r:?}");
+        assert_eq!(r.frames, h.len() as u64);
+        assert!((r.fps - fps).abs() < 0.5, "{r:?}");
+    }
+    assert!(report.flushes >= 1);
+    assert!(report.writer_cpu_s.is_some());
+}
+
+#[test]
+fn a_stalled_camera_loses_frames_and_the_other_does_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let options = RecordOptions {
+        max_duration: seconds(1.4),
+        ..RecordOptions::default()
+    };
+    let (report, take) = record_for(
+        dir.path(),
+        &[
+            "synthetic:64x48?fps=30&stall_after=10&stall_ms=500",
+            "synthetic:64x48?fps=30",
+        ],
+        &options,
+        None,
+    );
+    let stalled = &report.streams[0];
+    // 500 ms at 30 fps, less the 4 frames of slack: about 11 frames lost, shown as a gap in
+    // the sequence.
+    assert!((8..=15).contains(&stalled.dropped_source), "{stalled:?}");
+    let h = headers(&take, "cam0");
+    let gaps: u64 = count_dropped(&h);
+    assert_eq!(gaps, stalled.dropped_source);
+    let steady = headers(&take, "cam1");
+    assert_eq!(count_dropped(&steady), 0);
+    assert!(steady.len() >= 38, "{}", steady.len());
+    // The steady camera kept delivering through the stall: no gap over 2 periods.
+    for w in steady.windows(2) {
+        assert!(w[1].0 - w[0].0 < 2 * PERIOD_NS, "gap {:?}", w);
+    }
+}
+
+#[test]
+fn a_failing_camera_leaves_a_finished_take() {
+    let dir = tempfile::tempdir().unwrap();
+    let options = RecordOptions {
+        max_duration: seconds(0.8),
+        ..RecordOptions::default()
+    };
+    let (report, take) = record_for(
+        dir.path(),
+        &["synthetic:64x48", "synthetic:64x48?fail_after=5"],
+        &options,
+        None,
+    );
+    assert_eq!(report.camera_failures, 1);
+    match &report.streams[1].state {
+        CameraState::Failed(reason) => assert!(reason.contains("fail_after=5"), "{reason}"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(report.streams[1].frames, 5);
+    assert!(report.streams[0].frames >= 20, "{:?}", report.streams[0]);
+    assert_eq!(report.streams[0].state, CameraState::Stopped);
+    assert_eq!(take.stream("cam1").unwrap().frame_count, 5);
+}
+
+#[test]
+fn a_slow_writer_drops_the_newest_frames_or_makes_cameras_wait() {
+    let dir = tempfile::tempdir().unwrap();
+    let slow = RecordOptions {
+        max_duration: seconds(1.0),
+        queue_frames: 2,
+        writer_delay: std::time::Duration::from_millis(40),
+        ..RecordOptions::default()
+    };
+    let (report, take) = record_for(
+        dir.path(),
+        &["synthetic:64x48", "synthetic:64x48"],
+        &slow,
+        None,
+    );
+    for s in &report.streams {
+        assert!(s.dropped_queue >= 5, "{s:?}");
+        assert_eq!(s.dropped_source, 0);
+        // Dropped frames are sequence gaps in the take (but for drops after the last frame
+        // written, which no later frame shows).
+        let gaps = count_dropped(&headers(&take, &s.name));
+        assert!(
+            gaps <= s.dropped_queue && gaps + 3 >= s.dropped_queue,
+            "{gaps} {s:?}"
+        );
+    }
+    let blocking = RecordOptions {
+        max_duration: seconds(0.5),
+        overflow: Overflow::Block,
+        pace: false,
+        queue_frames: 2,
+        writer_delay: std::time::Duration::from_millis(5),
+        ..RecordOptions::default()
+    };
+    let (report, take) = record_for(dir.path(), &["synthetic:64x48"], &blocking, None);
+    assert_eq!(report.streams[0].dropped_queue, 0);
+    assert_eq!(count_dropped(&headers(&take, "cam0")), 0);
+    assert!(report.streams[0].frames > 20, "{:?}", report.streams[0]);
+}
+
+#[test]
+fn markers_are_reported_per_link() {
+    use opencv::core::{Mat, MatTraitConst, Rect, Scalar};
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let dict = opencv::aruco::get_predefined_dictionary_i32(0).unwrap();
+    let mut marker = Mat::default();
+    opencv::aruco::draw_marker(&dict, 7, 200, &mut marker, 1).unwrap();
+    let mut canvas =
+        Mat::new_rows_cols_with_default(480, 640, opencv::core::CV_8UC1, Scalar::all(255.0))
+            .unwrap();
+    let mut roi = Mat::roi_mut(&mut canvas, Rect::new(200, 140, 200, 200)).unwrap();
+    marker.copy_to(&mut roi).unwrap();
+    for i in 0..20 {
+        let p = frames.join(format!("f{i:03}.png"));
+        opencv::imgcodecs::imwrite(p.to_str().unwrap(), &canvas, &opencv::core::Vector::new())
+            .unwrap();
+    }
+    let object = ObjectDescription::from_yaml_str(
+        "format_version: 1\nobject_id: obj\ncategory: cabinet\ninstance: alex\n\
+         dictionary: DICT_4X4_50\nlinks:\n- name: base\n  markers:\n  - id: 3\n    side_m: 0.05\n\
+         - name: door\n  markers:\n  - id: 7\n    side_m: 0.05\n",
+    )
+    .unwrap();
+    let spec = format!("images:{}?fps=20", frames.display());
+    let (report, take) = record_for(
+        dir.path(),
+        &[spec.as_str()],
+        &RecordOptions::default(),
+        Some(&object),
+    );
+    let s = &report.streams[0];
+    assert_eq!(s.frames, 20);
+    assert_eq!(s.state, CameraState::Ended);
+    assert!(s.detections >= 3, "{s:?}");
+    let seen: BTreeMap<_, _> = s.link_sightings.iter().cloned().collect();
+    assert_eq!(seen["base"], 0);
+    assert_eq!(seen["door"], s.detections);
+    assert_eq!(take.stream("cam0").unwrap().width, 640);
+}
+
+#[test]
+fn a_camera_stuck_in_a_grab_is_given_up_when_stopping() {
+    let dir = tempfile::tempdir().unwrap();
+    let options = RecordOptions {
+        max_duration: seconds(0.5),
+        stop_grace: std::time::Duration::from_millis(300),
+        ..RecordOptions::default()
+    };
+    let t = std::time::Instant::now();
+    // The second camera stops returning after 3 frames (for a minute).
+    let (report, take) = record_for(
+        dir.path(),
+        &[
+            "synthetic:64x48",
+            "synthetic:64x48?stall_after=3&stall_ms=60000",
+        ],
+        &options,
+        None,
+    );
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(5),
+        "{:?}",
+        t.elapsed()
+    );
+    assert_eq!(report.streams[1].state, CameraState::Abandoned);
+    assert_eq!(report.streams[1].frames, 3);
+    assert!(report.streams[0].frames >= 12, "{:?}", report.streams[0]);
+    assert!(take.has_summary());
+}

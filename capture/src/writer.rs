@@ -121,6 +121,8 @@ pub struct TakeWriter {
     path: PathBuf,
     partial: PathBuf,
     writer: Option<mcap::Writer<BufWriter<File>>>,
+    /// A second handle on the file, to sync it while the MCAP writer owns the first.
+    sync_handle: File,
     options: WriterOptions,
     rig: Rig,
     streams: BTreeMap<String, StreamOut>,
@@ -152,6 +154,16 @@ impl<M: prost::Message> EncodeInto for M {
     fn encode_raw_into(&self, buf: &mut Vec<u8>) -> Result<(), prost::EncodeError> {
         prost::Message::encode(self, buf)
     }
+}
+
+/// The field number of `data` in `foxglove.RawImage`.
+const RAW_IMAGE_DATA_FIELD: u32 = 6;
+
+/// Appends a protobuf length-delimited field (wire type 2).
+fn append_bytes_field(buf: &mut Vec<u8>, field: u32, data: &[u8]) {
+    prost::encoding::encode_key(field, prost::encoding::WireType::LengthDelimited, buf);
+    prost::encoding::encode_varint(data.len() as u64, buf);
+    buf.extend_from_slice(data);
 }
 
 /// The path with `.partial` appended to its file name.
@@ -196,6 +208,9 @@ impl TakeWriter {
         }
         let partial = partial_path(&path);
         let file = File::create(&partial).map_err(|e| CaptureError::io(&partial, e))?;
+        let sync_handle = file
+            .try_clone()
+            .map_err(|e| CaptureError::io(&partial, e))?;
         let mcap_err = |source| CaptureError::Mcap {
             path: partial.clone(),
             source,
@@ -294,6 +309,7 @@ impl TakeWriter {
             path,
             partial,
             writer: Some(writer),
+            sync_handle,
             options: options.clone(),
             rig: rig.clone(),
             streams,
@@ -462,13 +478,15 @@ impl TakeWriter {
                 .encode_raw_into(&mut buf)
             }
             enc => {
-                let (format, data) = match (enc, image.format) {
+                let luma;
+                let (format, data): (PixelFormat, &[u8]) = match (enc, image.format) {
                     (ColorEncoding::Mono8, PixelFormat::Rgb8) => {
-                        (PixelFormat::Mono8, Bytes::from(rgb_to_luma(image.data)))
+                        luma = rgb_to_luma(image.data);
+                        (PixelFormat::Mono8, &luma)
                     }
-                    (_, f) => (f, Bytes::copy_from_slice(image.data)),
+                    (_, f) => (f, image.data),
                 };
-                RawImage {
+                let header = RawImage {
                     timestamp: ts,
                     frame_id: stream.to_owned(),
                     width: image.width,
@@ -477,9 +495,13 @@ impl TakeWriter {
                     step: image
                         .width
                         .saturating_mul(u32::try_from(format.channels()).unwrap_or(3)),
-                    data,
-                }
-                .encode_raw_into(&mut buf)
+                    data: Bytes::new(),
+                };
+                // The pixels are appended as field `data` straight from the caller's buffer
+                // (one copy fewer than through `Bytes`; protobuf fields may come in any order).
+                header
+                    .encode_raw_into(&mut buf)
+                    .map(|()| append_bytes_field(&mut buf, RAW_IMAGE_DATA_FIELD, data))
             }
         };
         self.scratch = buf;
@@ -579,6 +601,37 @@ impl TakeWriter {
         res.map_err(|e| self.mcap_err(e))?;
         self.attachments.push(name.to_owned());
         Ok(())
+    }
+
+    /// Ends the current chunk and hands everything written so far to the operating system, so
+    /// that a crash of this process (`kill -9`, a panic that aborts) loses nothing written
+    /// before this call: the `.partial` file then holds a clean prefix of complete chunks.
+    /// Chunks end when full anyway; a recorder calls this about once a second so a slow stream
+    /// loses at most that much. Smaller chunks compress a little worse.
+    pub fn flush(&mut self) -> Result<()> {
+        let res = self.writer_mut()?.flush();
+        res.map_err(|e| self.mcap_err(e))
+    }
+
+    /// [`Self::flush`], then waits until the file's data is on the disk (`fdatasync`), so a
+    /// power cut loses nothing written before this call either.
+    pub fn sync(&mut self) -> Result<()> {
+        self.flush()?;
+        self.sync_handle
+            .sync_data()
+            .map_err(|e| CaptureError::io(&self.partial, e))
+    }
+
+    /// Stops writing without finishing: nothing more reaches the file (buffered bytes are
+    /// discarded), so after a failed write (a full disk) the `.partial` file ends with what was
+    /// written before: complete chunks, possibly followed by one cut short, which
+    /// [`recover`](crate::recover) can salvage. Returns the `.partial` path.
+    pub fn abandon(mut self) -> PathBuf {
+        if let Some(writer) = self.writer.take() {
+            let (file, _unwritten) = writer.into_inner().into_parts();
+            drop(file);
+        }
+        self.partial.clone()
     }
 
     /// Frames written so far per stream.

@@ -45,9 +45,9 @@ impl Default for BoardMotionConfig {
             hold_s: [0.5, 1.0],
             move_s: [0.7, 1.3],
             distance_m: [0.6, 1.5],
-            max_tilt_deg: 40.0,
+            max_tilt_deg: 55.0,
             shared_fraction: 0.5,
-            tremor_mm: 0.3,
+            tremor_mm: 0.2,
         }
     }
 }
@@ -115,58 +115,100 @@ impl BoardMotion {
             .iter()
             .filter(|c| c.kind == pokenet_geom::StreamKind::Color)
             .collect();
+        let world_from: Vec<Isometry3<f64>> = colour
+            .iter()
+            .map(|c| *(rig.world_from_rig * c.camera_from_rig.inverse()).isometry())
+            .collect();
+        // Where the cameras' views overlap: the point nearest to all optical axes.
+        let overlap = nearest_to_axes(&world_from);
+        let cameras_mid = Point3::from(
+            world_from
+                .iter()
+                .map(|p| p.translation.vector)
+                .sum::<Vector3<f64>>()
+                / world_from.len() as f64,
+        );
+        let fits = |pose: &Isometry3<f64>, cams: &[usize]| {
+            cams.iter().all(|&c| {
+                visible(
+                    &colour[c].intrinsics,
+                    &(world_from[c].inverse() * pose),
+                    w,
+                    h,
+                )
+            })
+        };
         let mut keys = Vec::with_capacity(config.poses);
         let mut t = 0.5;
         for i in 0..config.poses {
-            let cam = colour[i % colour.len()];
-            let world_from_camera = rig.world_from_rig * cam.camera_from_rig.inverse();
-            let k = &cam.intrinsics;
-            let shared = rng.random_bool(config.shared_fraction.clamp(0.0, 1.0));
-            let (lo, hi) = if shared { (0.35, 0.65) } else { (0.15, 0.85) };
-            let pixel = Point2::new(
-                rng.random_range(lo..hi) * f64::from(k.width_px),
-                rng.random_range(lo..hi) * f64::from(k.height_px),
-            );
-            let z = range(rng, config.distance_m);
-            let centre_in_camera = k.backproject(&pixel, z).ok_or_else(|| {
-                SimError::InvalidConfig("board pose outside the lens model".into())
-            })?;
-            // Face the camera, then tilt about a random in-plane axis and roll freely.
-            let towards = centre_in_camera.coords.normalize();
-            let tilt_axis = Unit::new_normalize(towards.cross(&Vector3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                0.0,
-            )));
-            let tilt = UnitQuaternion::from_axis_angle(
-                &tilt_axis,
-                rng.random_range(0.0..config.max_tilt_deg).to_radians(),
-            );
-            let roll = UnitQuaternion::from_axis_angle(
-                &Unit::new_normalize(towards),
-                rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
-            );
-            // The board's z points into the board, away from the camera.
-            let z_axis = towards;
-            let mut x_axis = Vector3::y().cross(&z_axis);
-            if x_axis.norm() < 1e-6 {
-                x_axis = Vector3::x();
+            let shared =
+                colour.len() > 1 && rng.random_bool(config.shared_fraction.clamp(0.0, 1.0));
+            let mut pose = None;
+            for attempt in 0..60 {
+                let candidate = if shared {
+                    // Near the overlap, pulled towards the cameras so its markers read well from
+                    // both, facing between them and tilted less so both see its face.
+                    let pull = rng.random_range(0.0..0.4);
+                    let centre = overlap
+                        + (cameras_mid - overlap) * pull
+                        + Vector3::new(
+                            rng.random_range(-0.2..0.2),
+                            rng.random_range(-0.2..0.2),
+                            rng.random_range(-0.15..0.15),
+                        );
+                    let towards_cameras: Vector3<f64> = world_from
+                        .iter()
+                        .map(|p| (p.translation.vector - centre.coords).normalize())
+                        .sum::<Vector3<f64>>()
+                        .normalize();
+                    board_pose(
+                        &centre,
+                        &(-towards_cameras),
+                        (w, h),
+                        config.max_tilt_deg.min(15.0),
+                        rng,
+                    )
+                } else {
+                    let c = (i + attempt) % colour.len();
+                    let k = &colour[c].intrinsics;
+                    let pixel = Point2::new(
+                        rng.random_range(0.15..0.85) * f64::from(k.width_px),
+                        rng.random_range(0.15..0.85) * f64::from(k.height_px),
+                    );
+                    let z = range(rng, config.distance_m);
+                    let Some(centre_in_camera) = k.backproject(&pixel, z) else {
+                        continue;
+                    };
+                    let centre = world_from[c] * centre_in_camera;
+                    let away =
+                        (centre - Point3::from(world_from[c].translation.vector)).normalize();
+                    board_pose(&centre, &away, (w, h), config.max_tilt_deg, rng)
+                };
+                let cams: Vec<usize> = if shared {
+                    (0..colour.len()).collect()
+                } else {
+                    vec![(i + attempt) % colour.len()]
+                };
+                if fits(&candidate, &cams) {
+                    pose = Some(candidate);
+                    break;
+                }
             }
-            let x_axis = x_axis.normalize();
-            let y_axis = z_axis.cross(&x_axis);
-            let facing = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
-                Matrix3::from_columns(&[x_axis, y_axis, z_axis]),
-            ));
-            let rotation = tilt * roll * facing;
-            let origin = centre_in_camera.coords - rotation * Vector3::new(w / 2.0, h / 2.0, 0.0);
-            let camera_from_board = Isometry3::from_parts(Translation3::from(origin), rotation);
+            let Some(world_from_board) = pose else {
+                continue;
+            };
             let hold = range(rng, config.hold_s);
             keys.push(Key {
                 hold_from_s: t,
                 hold_to_s: t + hold,
-                world_from_board: world_from_camera.isometry() * camera_from_board,
+                world_from_board,
             });
             t += hold + range(rng, config.move_s);
+        }
+        if keys.is_empty() {
+            return Err(SimError::InvalidConfig(
+                "board_motion: no board pose fits in the cameras' views; use a smaller board or larger distance_m".into(),
+            ));
         }
         let end_s = keys.last().map_or(1.0, |k| k.hold_to_s + 0.3);
         let pattern = Arc::new(board.pattern()?);
@@ -233,7 +275,8 @@ impl BoardMotion {
             (t_s * 4.1 + 1.0).sin(),
             (t_s * 3.7 + 2.0).sin(),
         ) * a;
-        let turn = Vector3::new((t_s * 4.7).sin(), (t_s * 3.3).cos(), 0.0) * (a * 2.0);
+        // Turning: the same displacement at a metre's lever.
+        let turn = Vector3::new((t_s * 4.7).sin(), (t_s * 3.3).cos(), 0.0) * a;
         Isometry3::from_parts(
             Translation3::from(wobble),
             UnitQuaternion::from_scaled_axis(turn),
@@ -254,4 +297,91 @@ impl BoardMotion {
             });
         }
     }
+}
+
+/// The board pose with its centre at `centre` and its normal (into the board) along `away`,
+/// tilted by up to `max_tilt_deg` and rolled freely.
+fn board_pose(
+    centre: &Point3<f64>,
+    away: &Vector3<f64>,
+    (w, h): (f64, f64),
+    max_tilt_deg: f64,
+    rng: &mut ChaCha8Rng,
+) -> Isometry3<f64> {
+    let z_axis = away.normalize();
+    let mut x_axis = Vector3::z().cross(&z_axis);
+    if x_axis.norm() < 1e-6 {
+        x_axis = Vector3::x();
+    }
+    let x_axis = x_axis.normalize();
+    let y_axis = z_axis.cross(&x_axis);
+    let facing = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
+        Matrix3::from_columns(&[x_axis, y_axis, z_axis]),
+    ));
+    let tilt_axis = Unit::new_normalize(z_axis.cross(&Vector3::new(
+        rng.random_range(-1.0..1.0),
+        rng.random_range(-1.0..1.0),
+        rng.random_range(-1.0..1.0),
+    )));
+    let tilt = UnitQuaternion::from_axis_angle(
+        &tilt_axis,
+        rng.random_range(0.0..max_tilt_deg.max(1e-3)).to_radians(),
+    );
+    let roll = UnitQuaternion::from_axis_angle(
+        &Unit::new_normalize(z_axis),
+        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+    );
+    let rotation = tilt * roll * facing;
+    let origin = centre.coords - rotation * Vector3::new(w / 2.0, h / 2.0, 0.0);
+    Isometry3::from_parts(Translation3::from(origin), rotation)
+}
+
+/// Whether the whole board is in the image (5 % margin) and shows its printed face.
+fn visible(
+    k: &pokenet_geom::CameraIntrinsics,
+    camera_from_board: &Isometry3<f64>,
+    w: f64,
+    h: f64,
+) -> bool {
+    // The printed face looks along −z of the board: towards the camera means the board's z
+    // points away from it.
+    let normal = camera_from_board.rotation * Vector3::z();
+    let centre = camera_from_board * Point3::new(w / 2.0, h / 2.0, 0.0);
+    if normal.dot(&centre.coords.normalize()) < 0.35 {
+        return false;
+    }
+    let (mx, my) = (0.05 * f64::from(k.width_px), 0.05 * f64::from(k.height_px));
+    [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)]
+        .iter()
+        .all(|(x, y)| {
+            k.project(&(camera_from_board * Point3::new(*x, *y, 0.0)))
+                .is_some_and(|p| {
+                    p.x > mx
+                        && p.y > my
+                        && p.x < f64::from(k.width_px) - mx
+                        && p.y < f64::from(k.height_px) - my
+                })
+        })
+}
+
+/// The point nearest (least squares) to the optical axes of the cameras at `world_from_camera`.
+fn nearest_to_axes(world_from_camera: &[Isometry3<f64>]) -> Point3<f64> {
+    let mut a = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    for pose in world_from_camera {
+        let d = pose.rotation * Vector3::z();
+        let p = pose.translation.vector;
+        let proj = Matrix3::identity() - d * d.transpose();
+        a += proj;
+        b += proj * p;
+    }
+    a.try_inverse().map_or_else(
+        || {
+            Point3::from(
+                world_from_camera[0].translation.vector
+                    + world_from_camera[0].rotation * Vector3::new(0.0, 0.0, 1.0),
+            )
+        },
+        |inv| Point3::from(inv * b),
+    )
 }

@@ -15,6 +15,33 @@ use crate::progress;
 pub enum Bench {
     /// Virtual-lab throughput at the default rig resolution (2 colour images + depth).
     Sim(SimArgs),
+    /// Recording throughput: 2 colour 1280x720 + 1 depth 640x480 synthetic cameras into a take,
+    /// per compression and colour encoding, and the writer thread's CPU time.
+    Capture(CaptureArgs),
+}
+
+/// Options of `pokenet bench capture`.
+#[derive(Debug, clap::Args)]
+pub struct CaptureArgs {
+    /// Seconds per run.
+    #[arg(long, default_value_t = 4.0)]
+    pub seconds: f64,
+    /// Where the takes are written (the disk recordings will go to; default: a temporary
+    /// folder). Each take is deleted after its run.
+    #[arg(long)]
+    pub dir: Option<std::path::PathBuf>,
+    /// Colour size.
+    #[arg(long, default_value = "1280x720")]
+    pub color_size: String,
+    /// Depth size.
+    #[arg(long, default_value = "640x480")]
+    pub depth_size: String,
+    /// Do not wait for the disk at each flush (as `capture record --no-sync`).
+    #[arg(long)]
+    pub no_sync: bool,
+    /// Print the figures as JSON on standard output.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Options of `pokenet bench sim`.
@@ -66,6 +93,7 @@ struct Report {
 pub fn run(bench: &Bench) -> anyhow::Result<ExitCode> {
     match bench {
         Bench::Sim(args) => sim(args),
+        Bench::Capture(args) => capture(args),
     }
 }
 
@@ -194,6 +222,259 @@ fn sim(args: &SimArgs) -> anyhow::Result<ExitCode> {
         "RENDER_MS, SENSOR_MS: thread time per frame set summed over the 3 streams (they run in \
          parallel);\nWRITE_MS: the writer thread's time per frame set (encoding, compression, \
          file writes);\nWALL_S includes set-up (lens ray maps, object, rig).\n",
+    );
+    print_text(&s)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Debug, Serialize)]
+struct CaptureRun {
+    name: String,
+    paced: bool,
+    color_encoding: ColorEncoding,
+    compression: ChunkCompression,
+    wall_s: f64,
+    /// Frame sets (one frame of every stream) written per second.
+    frame_sets_per_s: f64,
+    /// Frames written per second, per stream.
+    fps: Vec<(String, f64)>,
+    dropped: u64,
+    bytes: u64,
+    mb_per_s: f64,
+    mb_per_frame_set: f64,
+    writer_cpu_s: Option<f64>,
+    /// The writer's CPU time per frame set times 30: the cores writing takes at 30 fps.
+    writer_cores_at_30_fps: Option<f64>,
+    goal_met: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct CaptureBench {
+    cpus: usize,
+    streams: Vec<String>,
+    sync: bool,
+    dir: String,
+    goal: String,
+    runs: Vec<CaptureRun>,
+}
+
+fn capture(args: &CaptureArgs) -> anyhow::Result<ExitCode> {
+    use pokenet_capture::{
+        Camera, NOMINAL_RIG_ID, Overflow, RecordCamera, RecordOptions, Recorder, SessionMetadata,
+        SourceSpec, TakeWriter, WriterOptions, nominal_rig,
+    };
+    if !(args.seconds.is_finite() && args.seconds > 0.0) {
+        anyhow::bail!("--seconds must be positive");
+    }
+    let temp;
+    let dir = match &args.dir {
+        Some(d) => {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            d.clone()
+        }
+        None => {
+            temp = tempfile::tempdir().context("creating a temporary folder")?;
+            temp.path().to_owned()
+        }
+    };
+    let sources = [
+        format!("synthetic:{}", args.color_size),
+        format!("synthetic:{}", args.color_size),
+        format!("synthetic:{}?depth", args.depth_size),
+    ];
+    let zstd = ChunkCompression::Zstd { level: 1 };
+    let variants = [
+        ("rgb8 + zstd-1 (default)", ColorEncoding::Rgb8, zstd, false),
+        (
+            "rgb8 + lz4",
+            ColorEncoding::Rgb8,
+            ChunkCompression::Lz4,
+            false,
+        ),
+        (
+            "rgb8 + none",
+            ColorEncoding::Rgb8,
+            ChunkCompression::None,
+            false,
+        ),
+        ("mono8 + zstd-1", ColorEncoding::Mono8, zstd, false),
+        (
+            "png + none",
+            ColorEncoding::Png,
+            ChunkCompression::None,
+            false,
+        ),
+        (
+            "rgb8 + zstd-1, live 30 fps",
+            ColorEncoding::Rgb8,
+            zstd,
+            true,
+        ),
+    ];
+    let bar = progress::bar(variants.len() as u64, "bench capture", "runs", args.json);
+    let mut runs = Vec::new();
+    for (i, (name, color_encoding, compression, paced)) in variants.into_iter().enumerate() {
+        let cameras = sources
+            .iter()
+            .map(|s| Camera::open(&s.parse::<SourceSpec>()?))
+            .collect::<Result<Vec<_>, _>>()?;
+        let infos: Vec<_> = cameras.iter().map(|c| c.info().clone()).collect();
+        let (rig, streams) = nominal_rig(&infos)?;
+        let session = SessionMetadata::new("bench", "bench", "bench", 1, NOMINAL_RIG_ID);
+        let path = dir.join(format!("bench-capture-{i}.mcap"));
+        let writer_options = WriterOptions {
+            compression,
+            color_encoding,
+            ..WriterOptions::default()
+        };
+        let writer = TakeWriter::create(&path, &writer_options, &session, &rig)?;
+        let options = RecordOptions {
+            pace: paced,
+            overflow: if paced {
+                Overflow::DropNewest
+            } else {
+                Overflow::Block
+            },
+            sync: !args.no_sync,
+            max_duration: Some(std::time::Duration::from_secs_f64(args.seconds)),
+            ..RecordOptions::default()
+        };
+        let cams = cameras
+            .into_iter()
+            .zip(streams)
+            .map(|(camera, s)| RecordCamera {
+                camera,
+                color_stream: s.color,
+                depth_stream: s.depth,
+            })
+            .collect();
+        let recorder = Recorder::start(writer, cams, &options, None, None)?;
+        while !recorder.is_done() {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let report = recorder
+            .finish()
+            .with_context(|| format!("benchmark run {name:?}"))?;
+        let _ = std::fs::remove_file(&report.written.path);
+        // Live runs: the frames of the recording window; fed runs: the writer's pace, queue
+        // drain and finish included.
+        let wall = if paced {
+            args.seconds
+        } else {
+            report.wall_s.max(1e-9)
+        };
+        // SETS/S: the rate every stream sustained (the slowest one's); per-set figures: per
+        // mean frames written per stream.
+        let sets = report.streams.iter().map(|s| s.frames).min().unwrap_or(0);
+        let total: u64 = report.streams.iter().map(|s| s.frames).sum();
+        #[allow(clippy::cast_precision_loss)]
+        let (sets_f, bytes_f, mean_sets) = (
+            sets as f64,
+            report.written.bytes as f64,
+            total as f64 / report.streams.len().max(1) as f64,
+        );
+        let per_set_cpu = report.writer_cpu_s.map(|c| c / mean_sets.max(1.0));
+        let cores = per_set_cpu.map(|c| c * 30.0);
+        let dropped = report
+            .streams
+            .iter()
+            .map(|s| s.dropped_queue + s.dropped_source)
+            .sum();
+        let sets_per_s = sets_f / wall;
+        runs.push(CaptureRun {
+            name: name.to_owned(),
+            paced,
+            color_encoding,
+            compression,
+            wall_s: wall,
+            frame_sets_per_s: sets_per_s,
+            #[allow(clippy::cast_precision_loss)]
+            fps: report
+                .streams
+                .iter()
+                .map(|s| (s.name.clone(), s.frames as f64 / wall))
+                .collect(),
+            dropped,
+            bytes: report.written.bytes,
+            mb_per_s: bytes_f / 1e6 / wall,
+            mb_per_frame_set: bytes_f / 1e6 / mean_sets.max(1.0),
+            writer_cpu_s: report.writer_cpu_s,
+            writer_cores_at_30_fps: cores,
+            goal_met: if paced {
+                dropped == 0 && sets_per_s >= 29.0
+            } else {
+                sets_per_s >= 30.0
+            } && cores.is_some_and(|c| c < 1.0),
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let report = CaptureBench {
+        cpus: std::thread::available_parallelism().map_or(1, usize::from),
+        streams: sources.to_vec(),
+        sync: !args.no_sync,
+        dir: dir.display().to_string(),
+        goal: "30 frame sets per second with under one core for writing".into(),
+        runs,
+    };
+    if args.json {
+        print_json(&report)?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut s = format!(
+        "recording, {} CPUs, streams {} (synthetic, in memory), {} s per run, into {}{}\n",
+        report.cpus,
+        report.streams.join(" + "),
+        args.seconds,
+        report.dir,
+        if report.sync {
+            ", fdatasync every second"
+        } else {
+            ""
+        }
+    );
+    let rows = report
+        .runs
+        .iter()
+        .map(|r| {
+            vec![
+                r.name.clone(),
+                format!("{:.1}", r.frame_sets_per_s),
+                r.fps
+                    .iter()
+                    .map(|(_, f)| format!("{f:.1}"))
+                    .collect::<Vec<_>>()
+                    .join("/"),
+                r.dropped.to_string(),
+                format!("{:.2}", r.mb_per_frame_set),
+                format!("{:.0}", r.mb_per_s),
+                r.writer_cpu_s.map_or("-".into(), |c| format!("{c:.2}")),
+                r.writer_cores_at_30_fps
+                    .map_or("-".into(), |c| format!("{c:.2}")),
+                if r.goal_met { "yes" } else { "no" }.into(),
+            ]
+        })
+        .collect();
+    s.push_str(&table(
+        &[
+            "RUN",
+            "SETS/S",
+            "FPS_PER_STREAM",
+            "DROPPED",
+            "MB/SET",
+            "MB/S",
+            "WRITER_CPU_S",
+            "CORES_AT_30FPS",
+            "GOAL",
+        ],
+        rows,
+        &[1, 2, 3, 4, 5, 6, 7],
+    ));
+    s.push_str(
+        "Runs but the last feed frames as fast as the writer takes them (the writer is the limit);\n\
+         the last paces the cameras at 30 fps as live ones and drops what the writer cannot take.\n\
+         CORES_AT_30FPS: the writer thread's CPU time per frame set x 30; GOAL: 30 sets/s (no drops\n\
+         when live) with CORES_AT_30FPS under 1.\n",
     );
     print_text(&s)?;
     Ok(ExitCode::SUCCESS)

@@ -1,12 +1,14 @@
-//! `pokenet demo`: the whole pipeline on the virtual lab, as far as it exists today: record a
-//! few takes of different objects and inspect them.
+//! `pokenet demo`: the whole pipeline on the virtual lab, as far as it exists today: film a
+//! calibration board and calibrate the rig from it (checked against the lab's truth), then record
+//! a few takes of different objects with the same rig and inspect them.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
+use pokenet_calibration::{Board, RecordingRig, RigOptions, calibrate_rig, save_rig};
 use pokenet_capture::{ColorEncoding, human_bytes};
-use pokenet_sim::{Category, Progress, SimConfig, simulate};
+use pokenet_sim::{Category, GroundTruth, Progress, SimConfig, simulate, truth_path};
 use serde::Serialize;
 
 use super::{print_json, print_text, table};
@@ -27,6 +29,13 @@ pub struct Args {
     /// Seed of the first take.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Seed of the rig (camera placement and lenses) shared by the board take and every object
+    /// take, as in a real session.
+    #[arg(long, default_value_t = 8)]
+    pub rig_seed: u64,
+    /// Poses the calibration board is held at.
+    #[arg(long, default_value_t = 40)]
+    pub board_poses: usize,
     /// Store colour as rgb8 instead of mono8 (three times the disk).
     #[arg(long)]
     pub rgb: bool,
@@ -57,24 +66,194 @@ struct TakeSummary {
     simulated_in_s: f64,
 }
 
+#[derive(Debug, Serialize)]
+struct CalibrationSummary {
+    board_take: PathBuf,
+    rig_file: PathBuf,
+    cameras: Vec<CameraCheck>,
+    extrinsics: Vec<ExtrinsicCheck>,
+    warnings: Vec<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct CameraCheck {
+    camera: String,
+    views: usize,
+    rms_px: f64,
+    fx_error_percent: f64,
+    fy_error_percent: f64,
+    cx_error_px: f64,
+    cy_error_px: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ExtrinsicCheck {
+    transform: String,
+    rotation_error_deg: f64,
+    translation_error_mm: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Summary {
+    calibration: CalibrationSummary,
+    takes: Vec<TakeSummary>,
+}
+
+/// Films a board with the demo's rig, calibrates the rig from it and compares with the truth.
+fn calibrate(args: &Args, dir: &std::path::Path) -> anyhow::Result<CalibrationSummary> {
+    let board = Board::charuco(10, 7, 0.05, 0.0375, "DICT_4X4_50")?;
+    let mut config = SimConfig::board(board.clone(), args.seed);
+    config.rig_seed = Some(args.rig_seed);
+    config.capture.fps = 5.0;
+    config.capture.writer.color_encoding = ColorEncoding::Mono8;
+    config.board_motion.poses = args.board_poses;
+    let recording = dir.join("board.mcap");
+    let bar = progress::bar(0, "1/3 simulate board", "frame sets", args.json);
+    let report = simulate(&config, &recording, &|p: Progress| {
+        bar.set_length(p.total);
+        bar.set_position(p.done);
+    })
+    .with_context(|| format!("simulating {}", recording.display()))?;
+    bar.finish_and_clear();
+    let source = RecordingRig::open(&report.recording)?;
+    let bar = progress::bar(
+        report.frame_sets,
+        "2/3 calibrate rig",
+        "frame sets",
+        args.json,
+    );
+    let rig = calibrate_rig(
+        &source,
+        &board,
+        &Default::default(),
+        &RigOptions::default(),
+        &|n| {
+            bar.set_position(n as u64);
+            if n as u64 >= report.frame_sets {
+                progress::busy(&bar, "2/3 calibrate rig");
+            }
+        },
+    )
+    .with_context(|| format!("calibrating the rig from {}", recording.display()))?;
+    bar.finish_and_clear();
+    let rig_file = dir.join("rig.yaml");
+    save_rig(&rig_file, &rig.rig, Some(&rig))?;
+    let truth = GroundTruth::load(&truth_path(&report.recording))?;
+    let mut cameras = Vec::new();
+    for stage in &rig.cameras {
+        let ours = rig.rig.camera(&stage.camera)?.intrinsics;
+        let theirs = truth.rig.camera(&stage.camera)?.intrinsics;
+        cameras.push(CameraCheck {
+            camera: stage.camera.clone(),
+            views: stage.used,
+            rms_px: stage.rms_px,
+            fx_error_percent: (ours.fx / theirs.fx - 1.0) * 100.0,
+            fy_error_percent: (ours.fy / theirs.fy - 1.0) * 100.0,
+            cx_error_px: ours.cx - theirs.cx,
+            cy_error_px: ours.cy - theirs.cy,
+        });
+    }
+    let reference = &rig.rig.cameras[0].name;
+    let mut extrinsics = Vec::new();
+    for cam in &rig.rig.cameras[1..] {
+        let ours = rig.rig.camera_from_camera(&cam.name, reference)?;
+        let theirs = truth.rig.camera_from_camera(&cam.name, reference)?;
+        let (angle, dist) = ours.distance_to(&theirs);
+        extrinsics.push(ExtrinsicCheck {
+            transform: format!("{}_from_{reference}", cam.name),
+            rotation_error_deg: angle.to_degrees(),
+            translation_error_mm: dist * 1000.0,
+        });
+    }
+    Ok(CalibrationSummary {
+        board_take: report.recording,
+        rig_file,
+        cameras,
+        extrinsics,
+        warnings: rig.warnings,
+    })
+}
+
+fn calibration_text(c: &CalibrationSummary) -> String {
+    let rows = c
+        .cameras
+        .iter()
+        .map(|k| {
+            vec![
+                k.camera.clone(),
+                k.views.to_string(),
+                format!("{:.3}", k.rms_px),
+                format!("{:+.3}", k.fx_error_percent),
+                format!("{:+.3}", k.fy_error_percent),
+                format!("{:+.2}", k.cx_error_px),
+                format!("{:+.2}", k.cy_error_px),
+            ]
+        })
+        .collect();
+    let mut text = format!(
+        "rig calibrated from {} into {} (errors against the virtual lab's truth)\n",
+        c.board_take.display(),
+        c.rig_file.display()
+    );
+    text += &table(
+        &[
+            "CAMERA",
+            "VIEWS",
+            "RMS_PX",
+            "FX_ERR_%",
+            "FY_ERR_%",
+            "CX_ERR_PX",
+            "CY_ERR_PX",
+        ],
+        rows,
+        &[1, 2, 3, 4, 5, 6],
+    );
+    let rows = c
+        .extrinsics
+        .iter()
+        .map(|e| {
+            vec![
+                e.transform.clone(),
+                format!("{:.4}", e.rotation_error_deg),
+                format!("{:.2}", e.translation_error_mm),
+            ]
+        })
+        .collect();
+    text += &table(&["TRANSFORM", "ROT_ERR_DEG", "TRANS_ERR_MM"], rows, &[1, 2]);
+    for w in &c.warnings {
+        text += &format!("  ! {w}\n");
+    }
+    text
+}
+
 /// Runs `pokenet demo`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let takes_dir = args.out.join("takes");
-    std::fs::create_dir_all(&takes_dir)
-        .with_context(|| format!("creating folder {}", takes_dir.display()))?;
+    let calibration_dir = args.out.join("calibration");
+    for dir in [&takes_dir, &calibration_dir] {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating folder {}", dir.display()))?;
+    }
     if !args.json {
         println!(
-            "pokenet demo: {} virtual-lab takes at {} fps into {}",
+            "pokenet demo: a board take and the rig calibration into {}, then {} virtual-lab takes at {} fps into {}",
+            calibration_dir.display(),
             args.takes,
             args.fps,
             takes_dir.display()
         );
+    }
+    let calibration = calibrate(args, &calibration_dir)?;
+    if !args.json {
+        print_text(&calibration_text(&calibration))?;
+        println!();
     }
     let mut summaries = Vec::new();
     for i in 0..args.takes {
         let category = DEMO_CATEGORIES[i as usize % DEMO_CATEGORIES.len()];
         let seed = args.seed + u64::from(i);
         let mut config = SimConfig::object(category, seed);
+        config.rig_seed = Some(args.rig_seed);
         config.capture.fps = args.fps;
         if !args.rgb {
             config.capture.writer.color_encoding = ColorEncoding::Mono8;
@@ -82,7 +261,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         let recording = takes_dir.join(format!("{category}-{seed:04}_take001.mcap"));
         let bar = progress::bar(
             0,
-            &format!("1/2 simulate {category}"),
+            &format!("3/3 simulate {category}"),
             "frame sets",
             args.json,
         );
@@ -95,7 +274,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         // Read the take back the way every later stage does.
         let inspected = pokenet_capture::inspect(&report.recording)
             .with_context(|| format!("inspecting {}", report.recording.display()))?;
-        let truth = pokenet_sim::GroundTruth::load(&report.truth)?;
+        let truth = GroundTruth::load(&report.truth)?;
         let object = truth.object.as_ref();
         summaries.push(TakeSummary {
             recording: report.recording.clone(),
@@ -118,7 +297,10 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         });
     }
     if args.json {
-        print_json(&summaries)?;
+        print_json(&Summary {
+            calibration,
+            takes: summaries,
+        })?;
         return Ok(ExitCode::SUCCESS);
     }
     let rows = summaries

@@ -8,6 +8,8 @@ use clap::Subcommand;
 use serde::Serialize;
 
 mod bench;
+mod calib;
+mod capture;
 mod demo;
 mod inspect;
 mod sim;
@@ -21,6 +23,12 @@ pub enum Command {
     Sim(Box<sim::Args>),
     /// Report on a recording: streams, frames, duration, dropped frames, metadata.
     Inspect(inspect::Args),
+    /// Calibration: print boards, calibrate camera intrinsics and the rig.
+    #[command(subcommand)]
+    Calib(calib::Calib),
+    /// Record takes from cameras, list cameras, recover unfinished takes.
+    #[command(subcommand)]
+    Capture(capture::Capture),
     /// Benchmarks that print a table of figures.
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -32,6 +40,8 @@ pub fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Demo(args) => demo::run(&args),
         Command::Sim(args) => sim::run(&args),
         Command::Inspect(args) => inspect::run(&args),
+        Command::Calib(calib) => calib::run(&calib),
+        Command::Capture(capture) => capture::run(&capture),
         Command::Bench(bench) => bench::run(&bench),
     }
 }

@@ -149,11 +149,12 @@ pub struct Args {
     /// A perfect lab: no lens distortion, sensor noise, blur, dropouts or dropped frames.
     #[arg(long)]
     pub ideal: bool,
-    /// Board: squares `XxY`.
-    #[arg(long, default_value = "7x5")]
+    /// Board: squares `XxY` (default 10x7 with 5 cm squares: an A2-sized board; small boards
+    /// calibrate focal length poorly).
+    #[arg(long, default_value = "10x7")]
     pub squares: Size,
     /// Board: square side in metres.
-    #[arg(long, allow_negative_numbers = true, default_value_t = 0.04)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.05)]
     pub square_size: f64,
     /// Board: ChArUco marker side in metres (default 3/4 of the square).
     #[arg(long, allow_negative_numbers = true)]

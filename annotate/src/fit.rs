@@ -1,0 +1,1193 @@
+//! The joint fitter: sample consensus, EM over an inlier/outlier mixture with Levenberg–
+//! Marquardt refinement, BIC model selection behind a minimum-motion gate, states, sign and
+//! operations.
+
+use std::f64::consts::PI;
+
+use nalgebra::{DMatrix, Matrix3, Point3, Unit, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::lm::{self, Noise};
+use crate::model::{JointKind, Model, Sample, wrap_angle};
+use crate::onset::{self, OnsetOptions, Operation};
+use crate::{AnnotateError, PoseTrack};
+
+/// Settings of [`fit_joint`]. The defaults suit hand-operated furniture tracked at 10–60 Hz.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitOptions {
+    /// Hypotheses drawn per candidate model in the sample consensus.
+    pub consensus_iterations: usize,
+    /// Least rotation (radians) for a revolute joint, and for a full-pose track to count as
+    /// moving; below it and below `min_travel_m` the joint is rigid.
+    pub min_rotation_rad: f64,
+    /// Least rotation (radians) for a revolute joint fitted to a position-only track, where
+    /// the rotation is only seen as the path's bend: a drawer's slightly curved path (tracker
+    /// distortion, play in the runners) bends by a few degrees.
+    pub min_rotation_position_only_rad: f64,
+    /// Least travel of the tracked point (metres) for a prismatic joint, and for a track to
+    /// count as moving.
+    pub min_travel_m: f64,
+    /// Least position noise σ (metres) with which the sample consensus scores hypotheses
+    /// (twice the noise seen in the track's second differences where that is more). Tracks
+    /// of real mechanisms deviate from ideal joints by millimetres; a tighter scale makes the
+    /// consensus prefer a model of part of the track.
+    pub consensus_sigma_position_m: f64,
+    /// Least orientation noise σ (radians) with which the sample consensus scores hypotheses.
+    pub consensus_sigma_rotation_rad: f64,
+    /// Least position noise σ the fitter assumes (metres); guards the likelihood against a
+    /// near-perfect synthetic track.
+    pub min_sigma_position_m: f64,
+    /// Least orientation noise σ the fitter assumes (radians).
+    pub min_sigma_rotation_rad: f64,
+    /// Most samples the fitter may call outliers, as a fraction.
+    pub max_outlier_fraction: f64,
+    /// A point fixed on the child link, in the child frame (metres), whose positions define
+    /// the anchor (full-pose tracks only, e.g. the centroid of the link's markers). `None`:
+    /// the child origin, or the tracked point of a position-only track.
+    pub reference_point_in_child_m: Option<Point3<f64>>,
+    /// How operations (motion onsets) are found.
+    pub onset: OnsetOptions,
+    /// Seed of the sample consensus (results are deterministic for a seed).
+    pub seed: u64,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        Self {
+            consensus_iterations: 200,
+            min_rotation_rad: 2.5_f64.to_radians(),
+            min_rotation_position_only_rad: 10.0_f64.to_radians(),
+            min_travel_m: 0.01,
+            consensus_sigma_position_m: 0.005,
+            consensus_sigma_rotation_rad: 1.0_f64.to_radians(),
+            min_sigma_position_m: 1e-5,
+            min_sigma_rotation_rad: 1e-5,
+            max_outlier_fraction: 0.5,
+            reference_point_in_child_m: None,
+            onset: OnsetOptions::default(),
+            seed: 0x706f_6b65,
+        }
+    }
+}
+
+/// Axis geometry of a prismatic or revolute joint, in the parent frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct JointAxis {
+    /// Unit axis. Prismatic: positive states move the child along it. Revolute: positive
+    /// states turn the child about it by the right-hand rule.
+    pub direction: Unit<Vector3<f64>>,
+    /// The point of the axis line nearest the centroid of the reference point's inlier
+    /// positions (metres). For a prismatic joint the line runs through the reference point's
+    /// path, so the anchor is the middle of that path.
+    pub anchor_m: Point3<f64>,
+    /// 1σ of the axis direction (degrees): the root of the trace of its 2×2 covariance, i.e.
+    /// the RMS angle between the fitted and the true axis.
+    pub axis_sigma_deg: f64,
+    /// 1σ of the anchor across the axis (millimetres): the root of the trace of the 2×2
+    /// covariance of the anchor perpendicular to the axis, i.e. the RMS distance of the true
+    /// axis line from the fitted anchor.
+    pub anchor_sigma_mm: f64,
+}
+
+/// One candidate model as fitted, for the record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CandidateFit {
+    /// The model.
+    pub kind: JointKind,
+    /// Bayesian information criterion, `−2 ln L + k ln n` (lower is better); `None` when the
+    /// model could not be fitted at all.
+    pub bic: Option<f64>,
+    /// Free parameters `k` counted in the BIC (model, noise scales, outlier ratio; per-sample
+    /// states are marginalised, not counted).
+    pub parameters: usize,
+    /// Whether the model passed the minimum-motion gate and could take part in the choice.
+    pub eligible: bool,
+    /// Why it was not eligible.
+    pub rejected_because: Option<String>,
+    /// Fraction of samples it calls outliers.
+    pub outlier_fraction: f64,
+    /// RMS of the inliers' position residuals, millimetres.
+    pub residual_rms_mm: f64,
+}
+
+/// A fitted joint: the child link's motion relative to its parent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JointFit {
+    /// The chosen model.
+    pub kind: JointKind,
+    /// Axis geometry; `None` for a rigid joint.
+    pub axis: Option<JointAxis>,
+    /// Per-sample state: radians (revolute) or metres (prismatic), zero at the first sample
+    /// (the first inlier where sample 0 is an outlier; where the joint rests at the start,
+    /// the mean over that rest); all zero for a rigid joint. Outliers
+    /// carry the state that best explains them; see `inliers`.
+    pub states: Vec<f64>,
+    /// Observed range of the inlier states `[min, max]`: what the demonstration showed, not
+    /// mechanical limits.
+    pub observed_range: [f64; 2],
+    /// 1σ of one sample's state (radians or metres), from the fit.
+    pub state_sigma: f64,
+    /// RMS of the inliers' position residuals, millimetres.
+    pub residual_rms_mm: f64,
+    /// RMS of the inliers' orientation residuals, degrees (full-pose tracks only).
+    pub residual_rms_deg: Option<f64>,
+    /// Position noise σ estimated by the fit, millimetres.
+    pub sigma_position_mm: f64,
+    /// Orientation noise σ estimated by the fit, degrees (full-pose tracks only).
+    pub sigma_rotation_deg: Option<f64>,
+    /// Fraction of samples that are outliers of the chosen model.
+    pub outlier_fraction: f64,
+    /// Per sample: whether it is an inlier of the chosen model.
+    pub inliers: Vec<bool>,
+    /// Every candidate model, in the order rigid, prismatic, revolute.
+    pub candidates: Vec<CandidateFit>,
+    /// BIC of the best other eligible candidate minus the chosen one's (positive); `None`
+    /// when no other candidate was eligible.
+    pub bic_margin: Option<f64>,
+    /// Operations: each time the joint starts moving after a rest, in time order (empty for
+    /// a rigid joint).
+    pub operations: Vec<Operation>,
+}
+
+impl JointFit {
+    /// The first operation, whose onset orders joints.
+    #[must_use]
+    pub fn first_onset(&self) -> Option<&Operation> {
+        self.operations.first()
+    }
+}
+
+/// Everything the candidate fits share.
+struct Context<'a> {
+    samples: &'a [Sample],
+    with_rot: bool,
+    /// Reference point positions in the parent frame, per sample.
+    reference: Vec<Vector3<f64>>,
+    reference_in_child: Vector3<f64>,
+    sigma0: Noise,
+    min_sigma: Noise,
+    /// ln of the outlier density (uniform over positions and rotations).
+    ln_outlier: f64,
+    options: &'a FitOptions,
+}
+
+/// A fitted candidate.
+struct Fitted {
+    model: Model,
+    states: Vec<f64>,
+    inliers: Vec<bool>,
+    noise: Noise,
+    log_likelihood: f64,
+    refined: lm::Refined,
+    centroid: Vector3<f64>,
+}
+
+/// Fits rigid, prismatic and revolute models to a track and chooses one; see the crate docs
+/// for the method and conventions.
+pub fn fit_joint(track: &PoseTrack, options: &FitOptions) -> Result<JointFit, AnnotateError> {
+    const MIN_SAMPLES: usize = 5;
+    if track.len() < MIN_SAMPLES {
+        return Err(AnnotateError::TooFewSamples {
+            found: track.len(),
+            needed: MIN_SAMPLES,
+        });
+    }
+    check_options(track, options)?;
+    let with_rot = track.has_orientation();
+    let samples: Vec<Sample> = (0..track.len())
+        .map(|i| Sample {
+            pos: track.positions_m()[i].coords,
+            rot: track.rotations().map(|r| r[i]),
+        })
+        .collect();
+    let reference_in_child = options
+        .reference_point_in_child_m
+        .map_or_else(Vector3::zeros, |p| p.coords);
+    let reference: Vec<Vector3<f64>> = samples
+        .iter()
+        .map(|s| {
+            s.pos
+                + s.rot
+                    .map_or_else(Vector3::zeros, |r| r * reference_in_child)
+        })
+        .collect();
+    let min_sigma = Noise {
+        sigma_p: options.min_sigma_position_m,
+        sigma_r: options.min_sigma_rotation_rad,
+    };
+    let sigma0 = difference_noise(&samples, min_sigma);
+    let ctx = Context {
+        ln_outlier: outlier_log_density(&samples, with_rot),
+        samples: &samples,
+        with_rot,
+        reference,
+        reference_in_child,
+        sigma0,
+        min_sigma,
+        options,
+    };
+
+    let mut fits: Vec<Option<Fitted>> = Vec::new();
+    for (k, kind) in JointKind::ALL.into_iter().enumerate() {
+        let mut rng = ChaCha8Rng::seed_from_u64(options.seed.wrapping_add(k as u64));
+        fits.push(fit_candidate(kind, &ctx, &mut rng));
+    }
+
+    // Minimum-motion gate.
+    let n = samples.len();
+    let travel = observed_travel(&ctx.reference).max(fits[1].as_ref().map_or(0.0, state_range));
+    let rotation = if with_rot {
+        observed_rotation(&samples)
+    } else {
+        0.0
+    };
+    let moving = travel >= options.min_travel_m || rotation >= options.min_rotation_rad;
+    let mut candidates = Vec::new();
+    for (kind, fit) in JointKind::ALL.into_iter().zip(&fits) {
+        let reason;
+        let mut bic = None;
+        let mut outlier_fraction = 1.0;
+        let mut rms_mm = f64::NAN;
+        let parameters = parameter_count(kind, with_rot);
+        if let Some(f) = fit {
+            #[allow(clippy::cast_precision_loss)]
+            let ln_n = (n as f64).ln();
+            #[allow(clippy::cast_precision_loss)]
+            let b = -2.0 * f.log_likelihood + parameters as f64 * ln_n;
+            bic = Some(b);
+            outlier_fraction = outlier_fraction_of(&f.inliers);
+            rms_mm = rms(f, &samples, false) * 1e3;
+            reason = gate(kind, f, moving, options);
+        } else {
+            reason = Some("no model could be fitted".to_string());
+        }
+        candidates.push(CandidateFit {
+            kind,
+            bic,
+            parameters,
+            eligible: reason.is_none(),
+            rejected_because: reason,
+            outlier_fraction,
+            residual_rms_mm: rms_mm,
+        });
+    }
+    let chosen = candidates
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.eligible)
+        .min_by(|a, b| {
+            a.1.bic
+                .unwrap_or(f64::INFINITY)
+                .total_cmp(&b.1.bic.unwrap_or(f64::INFINITY))
+        })
+        .map_or(0, |(i, _)| i);
+    let chosen_bic = candidates[chosen].bic.unwrap_or(f64::INFINITY);
+    let bic_margin = candidates
+        .iter()
+        .enumerate()
+        .filter(|(i, c)| *i != chosen && c.eligible)
+        .filter_map(|(_, c)| c.bic)
+        .min_by(f64::total_cmp)
+        .map(|b| b - chosen_bic);
+
+    let kind = JointKind::ALL[chosen];
+    let Some(fit) = fits[chosen].take() else {
+        // Not even a rigid model could be fitted: every sample disagrees.
+        return Err(AnnotateError::InvalidTrack(
+            "no joint model explains the track".to_string(),
+        ));
+    };
+    Ok(finish(kind, fit, &ctx, track, candidates, bic_margin))
+}
+
+fn check_options(track: &PoseTrack, o: &FitOptions) -> Result<(), AnnotateError> {
+    let positive = [
+        ("min_rotation_rad", o.min_rotation_rad),
+        (
+            "min_rotation_position_only_rad",
+            o.min_rotation_position_only_rad,
+        ),
+        ("min_travel_m", o.min_travel_m),
+        ("consensus_sigma_position_m", o.consensus_sigma_position_m),
+        (
+            "consensus_sigma_rotation_rad",
+            o.consensus_sigma_rotation_rad,
+        ),
+        ("min_sigma_position_m", o.min_sigma_position_m),
+        ("min_sigma_rotation_rad", o.min_sigma_rotation_rad),
+        ("onset.sigmas", o.onset.sigmas),
+    ];
+    for (name, v) in positive {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(AnnotateError::InvalidOptions(format!(
+                "{name} must be positive and finite, got {v}"
+            )));
+        }
+    }
+    if !(o.max_outlier_fraction >= 0.0 && o.max_outlier_fraction < 1.0) {
+        return Err(AnnotateError::InvalidOptions(format!(
+            "max_outlier_fraction must be in [0, 1), got {}",
+            o.max_outlier_fraction
+        )));
+    }
+    if o.consensus_iterations == 0 {
+        return Err(AnnotateError::InvalidOptions(
+            "consensus_iterations must be at least 1".to_string(),
+        ));
+    }
+    if o.reference_point_in_child_m.is_some() && !track.has_orientation() {
+        return Err(AnnotateError::InvalidOptions(
+            "reference_point_in_child_m needs a track with orientations".to_string(),
+        ));
+    }
+    Ok(())
+}
+
+/// Parameters counted in the BIC: the model's, the noise scales and the outlier ratio.
+fn parameter_count(kind: JointKind, with_rot: bool) -> usize {
+    crate::model::n_params(kind, with_rot) + if with_rot { 2 } else { 1 } + 1
+}
+
+/// Why a candidate may not be chosen, if it may not.
+fn gate(kind: JointKind, f: &Fitted, moving: bool, o: &FitOptions) -> Option<String> {
+    let range = state_range(f);
+    match kind {
+        JointKind::Rigid => None,
+        _ if !moving => Some(format!(
+            "the track moves less than {:.1} mm and {:.2}°",
+            o.min_travel_m * 1e3,
+            o.min_rotation_rad.to_degrees()
+        )),
+        JointKind::Prismatic => (range < o.min_travel_m).then(|| {
+            format!(
+                "travel {:.1} mm is under {:.1} mm",
+                range * 1e3,
+                o.min_travel_m * 1e3
+            )
+        }),
+        JointKind::Revolute => {
+            let radius = radius_of(&f.model, &f.centroid);
+            let min_rotation = if f.model.with_rot {
+                o.min_rotation_rad
+            } else {
+                o.min_rotation_position_only_rad
+            };
+            if range < min_rotation {
+                Some(format!(
+                    "rotation {:.2}° is under {:.2}°",
+                    range.to_degrees(),
+                    min_rotation.to_degrees()
+                ))
+            } else if !f.model.with_rot && radius * range < o.min_travel_m {
+                Some(format!(
+                    "arc {:.1} mm is under {:.1} mm",
+                    radius * range * 1e3,
+                    o.min_travel_m * 1e3
+                ))
+            } else {
+                None
+            }
+        }
+    }
+}
+
+fn radius_of(m: &Model, point: &Vector3<f64>) -> f64 {
+    let w = point - m.anchor;
+    (w - m.axis * w.dot(&m.axis)).norm()
+}
+
+fn state_range(f: &Fitted) -> f64 {
+    let (lo, hi) = inlier_range(&f.states, &f.inliers);
+    if hi >= lo { hi - lo } else { 0.0 }
+}
+
+fn inlier_range(states: &[f64], inliers: &[bool]) -> (f64, f64) {
+    states
+        .iter()
+        .zip(inliers)
+        .filter(|(_, i)| **i)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, (&q, _)| {
+            (a.0.min(q), a.1.max(q))
+        })
+}
+
+/// The travel a track shows: the 85th percentile of the reference point's distances from its
+/// start (the median of the first five samples), robust to up to 15% outliers.
+fn observed_travel(reference: &[Vector3<f64>]) -> f64 {
+    let head = &reference[..reference.len().min(5)];
+    let mut start = Vector3::zeros();
+    for c in 0..3 {
+        let mut v: Vec<f64> = head.iter().map(|p| p[c]).collect();
+        start[c] = median(&mut v);
+    }
+    let mut d: Vec<f64> = reference.iter().map(|p| (p - start).norm()).collect();
+    d.sort_by(f64::total_cmp);
+    d[((d.len() * 85) / 100).min(d.len() - 1)]
+}
+
+/// The rotation a full-pose track shows: the 85th percentile of the angles from the first
+/// sample's rotation (robust to up to 15% outliers).
+fn observed_rotation(samples: &[Sample]) -> f64 {
+    let Some(first) = samples.iter().find_map(|s| s.rot) else {
+        return 0.0;
+    };
+    let mut angles: Vec<f64> = samples
+        .iter()
+        .filter_map(|s| s.rot.map(|r| r.angle_to(&first)))
+        .collect();
+    // Ignore the largest 15% (outliers); what is left is a lower bound of the range.
+    angles.sort_by(f64::total_cmp);
+    let k = (angles.len() * 85) / 100;
+    angles[k.min(angles.len() - 1)]
+}
+
+fn outlier_fraction_of(inliers: &[bool]) -> f64 {
+    #[allow(clippy::cast_precision_loss)]
+    let f = inliers.iter().filter(|v| !**v).count() as f64 / inliers.len().max(1) as f64;
+    f
+}
+
+/// RMS over inliers of position (metres) or rotation (radians) residuals.
+fn rms(f: &Fitted, samples: &[Sample], rotation: bool) -> f64 {
+    let mut sum = 0.0;
+    let mut count = 0usize;
+    for ((s, &q), _) in samples
+        .iter()
+        .zip(&f.states)
+        .zip(&f.inliers)
+        .filter(|(_, i)| **i)
+    {
+        let (ep, er) = f.model.errors(s, q);
+        sum += if rotation { er } else { ep };
+        count += 1;
+    }
+    #[allow(clippy::cast_precision_loss)]
+    let v = (sum / count.max(1) as f64).sqrt();
+    v
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mid = values.len() / 2;
+    let (_, m, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
+    *m
+}
+
+/// Noise from second differences (white noise: `Var(x₋ − 2x + x₊) = 6σ²`), robust (MAD).
+/// Smooth motion sampled densely barely contributes; filtered tracks read low.
+fn difference_noise(samples: &[Sample], floor: Noise) -> Noise {
+    let mut dp = Vec::with_capacity(samples.len() * 3);
+    let mut dr = Vec::new();
+    for w in samples.windows(3) {
+        let d = w[0].pos - 2.0 * w[1].pos + w[2].pos;
+        dp.extend(d.iter().map(|v| v.abs()));
+        if let (Some(a), Some(b), Some(c)) = (w[0].rot, w[1].rot, w[2].rot) {
+            let d = (c * b.inverse()).scaled_axis() - (b * a.inverse()).scaled_axis();
+            dr.extend(d.iter().map(|v| v.abs()));
+        }
+    }
+    let scale = 1.4826 / 6.0_f64.sqrt();
+    Noise {
+        sigma_p: (median(&mut dp) * scale).max(floor.sigma_p),
+        sigma_r: (median(&mut dr) * scale).max(floor.sigma_r),
+    }
+}
+
+/// ln of the outlier density: uniform over the positions' bounding box grown by 5 cm on each
+/// side, and (full poses) uniform over rotations (volume 8π²).
+fn outlier_log_density(samples: &[Sample], with_rot: bool) -> f64 {
+    let mut lo = Vector3::repeat(f64::INFINITY);
+    let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    for s in samples {
+        lo = lo.inf(&s.pos);
+        hi = hi.sup(&s.pos);
+    }
+    let volume: f64 = (hi - lo).iter().map(|e| e + 0.1).product();
+    let rot = if with_rot { (8.0 * PI * PI).ln() } else { 0.0 };
+    -volume.ln() - rot
+}
+
+/// How the per-sample state's one degree of freedom splits between the position and the
+/// rotation residuals: `(c_p, c_r)`, the effective residual dimensions per sample.
+fn dof_split(m: &Model, noise: Noise, centroid: &Vector3<f64>) -> (f64, f64) {
+    match m.kind {
+        JointKind::Rigid => (3.0, 3.0),
+        JointKind::Prismatic => (2.0, 3.0),
+        JointKind::Revolute => {
+            if !m.with_rot {
+                return (2.0, 3.0);
+            }
+            let _ = centroid;
+            let wp = radius_of(m, &m.p0).powi(2) / noise.sigma_p.powi(2);
+            let wr = 1.0 / noise.sigma_r.powi(2);
+            let share = wp / (wp + wr);
+            (3.0 - share, 2.0 + share)
+        }
+    }
+}
+
+/// `|∂r/∂q|²` of the scaled residual: how many σ one unit of state moves a sample.
+fn state_information(m: &Model, noise: Noise) -> f64 {
+    match m.kind {
+        JointKind::Rigid => 0.0,
+        JointKind::Prismatic => 1.0 / noise.sigma_p.powi(2),
+        JointKind::Revolute => {
+            let rot = if m.with_rot {
+                1.0 / noise.sigma_r.powi(2)
+            } else {
+                0.0
+            };
+            radius_of(m, &m.p0).powi(2) / noise.sigma_p.powi(2) + rot
+        }
+    }
+}
+
+/// Per-sample inlier log density, given the squared errors and the observed state range.
+///
+/// Rigid: the Gaussian of the residual. Prismatic and revolute: the state is marginalised
+/// over a uniform prior on the observed range `L`, which leaves the Gaussian across the path
+/// times `√(2π) / (L·|∂r/∂q|)`.
+struct Density {
+    with_rot: bool,
+    noise: Noise,
+    constant: f64,
+}
+
+impl Density {
+    fn new(m: &Model, noise: Noise, state_range: f64) -> Self {
+        let ln2pi = (2.0 * PI).ln();
+        let comps = if m.with_rot { 6.0 } else { 3.0 };
+        let mut constant = -0.5 * comps * ln2pi - 3.0 * noise.sigma_p.ln();
+        if m.with_rot {
+            constant -= 3.0 * noise.sigma_r.ln();
+        }
+        if m.has_state() {
+            let path = (state_range * state_information(m, noise).sqrt()).max((2.0 * PI).sqrt());
+            constant += 0.5 * ln2pi - path.ln();
+        }
+        Self {
+            with_rot: m.with_rot,
+            noise,
+            constant,
+        }
+    }
+
+    fn ln(&self, ep: f64, er: f64) -> f64 {
+        let mut chi2 = ep / self.noise.sigma_p.powi(2);
+        if self.with_rot {
+            chi2 += er / self.noise.sigma_r.powi(2);
+        }
+        self.constant - 0.5 * chi2
+    }
+}
+
+/// `ln((1−γ)·e^a + γ·e^b)` and the inlier posterior.
+fn mixture(ln_inlier: f64, ln_outlier: f64, gamma: f64) -> (f64, f64) {
+    let a = (1.0 - gamma).ln() + ln_inlier;
+    let b = gamma.ln() + ln_outlier;
+    let top = a.max(b);
+    let ln_p = top + ((a - top).exp() + (b - top).exp()).ln();
+    (ln_p, (a - ln_p).exp())
+}
+
+/// States of every sample by projection; revolute states unwrapped along time.
+fn project_all(m: &Model, ctx: &Context<'_>, noise: Noise, states: &mut Vec<f64>) {
+    states.clear();
+    states.extend(
+        ctx.samples
+            .iter()
+            .map(|s| m.project(s, noise.sigma_p, noise.sigma_r)),
+    );
+    if m.kind == JointKind::Revolute {
+        for i in 1..states.len() {
+            states[i] = states[i - 1] + wrap_angle(states[i] - states[i - 1]);
+        }
+    }
+}
+
+/// Unwraps revolute states along time: each inlier within π of the previous inlier, each
+/// outlier within π of the last inlier before it (outliers never carry the unwrapping).
+fn unwrap_by_inliers(states: &mut [f64], inliers: &[bool]) {
+    let mut last: Option<f64> = None;
+    for (q, &inlier) in states.iter_mut().zip(inliers) {
+        if let Some(prev) = last {
+            *q = prev + wrap_angle(*q - prev);
+        }
+        if inlier {
+            last = Some(*q);
+        }
+    }
+}
+
+/// Re-projects the outliers' states, unwrapped next to the previous sample's state.
+fn project_outliers(
+    m: &Model,
+    ctx: &Context<'_>,
+    noise: Noise,
+    states: &mut [f64],
+    inliers: &[bool],
+) {
+    for i in 0..states.len() {
+        if inliers[i] {
+            continue;
+        }
+        let q = m.project(&ctx.samples[i], noise.sigma_p, noise.sigma_r);
+        states[i] = if m.kind == JointKind::Revolute && i > 0 {
+            states[i - 1] + wrap_angle(q - states[i - 1])
+        } else {
+            q
+        };
+    }
+}
+
+fn percentile_range(values: &mut [f64]) -> f64 {
+    if values.len() < 2 {
+        return 0.0;
+    }
+    let n = values.len();
+    let lo_k = n / 20;
+    let hi_k = n - 1 - n / 20;
+    let (_, lo, _) = values.select_nth_unstable_by(lo_k, f64::total_cmp);
+    let lo = *lo;
+    let (_, hi, _) = values.select_nth_unstable_by(hi_k, f64::total_cmp);
+    (*hi - lo) * 1.1
+}
+
+/// One random minimal-set hypothesis, or `None` for a degenerate draw.
+fn hypothesis(kind: JointKind, ctx: &Context<'_>, rng: &mut ChaCha8Rng) -> Option<Model> {
+    let s = ctx.samples;
+    let n = s.len();
+    let rot = |i: usize| s[i].rot.unwrap_or_else(UnitQuaternion::identity);
+    let min_sep = 3.0 * ctx.sigma0.sigma_p;
+    match kind {
+        JointKind::Rigid => {
+            let i = rng.random_range(0..n);
+            Model::new(kind, ctx.with_rot, Vector3::z(), s[i].pos, s[i].pos, rot(i))
+        }
+        JointKind::Prismatic => {
+            let (i, j) = (rng.random_range(0..n), rng.random_range(0..n));
+            let d = s[j].pos - s[i].pos;
+            if d.norm() < min_sep {
+                return None;
+            }
+            Model::new(kind, ctx.with_rot, d, s[i].pos, s[i].pos, rot(i))
+        }
+        JointKind::Revolute if !ctx.with_rot => {
+            let (i, j, k) = (
+                rng.random_range(0..n),
+                rng.random_range(0..n),
+                rng.random_range(0..n),
+            );
+            let (a, b, c) = (s[i].pos, s[j].pos, s[k].pos);
+            let (u, v) = (b - a, c - a);
+            if u.norm() < min_sep || v.norm() < min_sep || (c - b).norm() < min_sep {
+                return None;
+            }
+            let w = u.cross(&v);
+            let w2 = w.norm_squared();
+            if w2 < 1e-6 * u.norm_squared() * v.norm_squared() {
+                return None;
+            }
+            let center =
+                a + (v.cross(&w) * u.norm_squared() + w.cross(&u) * v.norm_squared()) / (2.0 * w2);
+            if (center - a).norm() > 20.0 {
+                return None;
+            }
+            Model::new(kind, false, w, center, a, UnitQuaternion::identity())
+        }
+        JointKind::Revolute => {
+            let (i, j) = (rng.random_range(0..n), rng.random_range(0..n));
+            let rel = rot(j) * rot(i).inverse();
+            let (axis, angle) = rel.axis_angle()?;
+            let min_angle = (0.5 * ctx.options.min_rotation_rad).max(5.0 * ctx.sigma0.sigma_r);
+            if angle < min_angle {
+                return None;
+            }
+            // (I − R)·a = p_j − R·p_i, solved in the plane across the axis.
+            let m: Matrix3<f64> = Matrix3::identity() - rel.to_rotation_matrix().into_inner();
+            let rhs = s[j].pos - rel * s[i].pos;
+            let anchor = m.svd(true, true).solve(&rhs, 1e-9).ok()?;
+            Model::new(kind, true, axis.into_inner(), anchor, s[i].pos, rot(i))
+        }
+    }
+}
+
+/// MLESAC score of a hypothesis on a subsample: the mixture log-likelihood with the outlier
+/// ratio re-estimated by EM (higher is better).
+fn score(m: &Model, ctx: &Context<'_>, subsample: &[usize], scratch: &mut Vec<f64>) -> f64 {
+    let noise = Noise {
+        sigma_p: (2.0 * ctx.sigma0.sigma_p).max(ctx.options.consensus_sigma_position_m),
+        sigma_r: (2.0 * ctx.sigma0.sigma_r).max(ctx.options.consensus_sigma_rotation_rad),
+    };
+    scratch.clear();
+    scratch.extend(
+        subsample
+            .iter()
+            .map(|&i| m.project(&ctx.samples[i], noise.sigma_p, noise.sigma_r)),
+    );
+    let mut errors = Vec::with_capacity(subsample.len());
+    for (&i, &q) in subsample.iter().zip(scratch.iter()) {
+        errors.push(m.errors(&ctx.samples[i], q));
+    }
+    let range = percentile_range(scratch);
+    let density = Density::new(m, noise, range);
+    let ln_in: Vec<f64> = errors.iter().map(|&(ep, er)| density.ln(ep, er)).collect();
+    let mut gamma = 0.5_f64;
+    let max_gamma = ctx.options.max_outlier_fraction.max(1e-6);
+    let mut total = 0.0;
+    for _ in 0..4 {
+        total = 0.0;
+        let mut w_sum = 0.0;
+        for &l in &ln_in {
+            let (ln_p, w) = mixture(l, ctx.ln_outlier, gamma);
+            total += ln_p;
+            w_sum += w;
+        }
+        #[allow(clippy::cast_precision_loss)]
+        let g = 1.0 - w_sum / ln_in.len() as f64;
+        gamma = g.clamp(1e-6, max_gamma);
+    }
+    total
+}
+
+/// Median of a chi distribution with `k` degrees of freedom (Wilson–Hilferty).
+fn chi_median(k: f64) -> f64 {
+    (k * (1.0 - 2.0 / (9.0 * k)).powi(3)).sqrt()
+}
+
+fn inlier_centroid(ctx: &Context<'_>, inliers: &[bool]) -> Vector3<f64> {
+    let mut sum = Vector3::zeros();
+    let mut count = 0.0;
+    for (p, _) in ctx.reference.iter().zip(inliers).filter(|(_, i)| **i) {
+        sum += p;
+        count += 1.0;
+    }
+    if count > 0.0 { sum / count } else { sum }
+}
+
+fn fit_candidate(kind: JointKind, ctx: &Context<'_>, rng: &mut ChaCha8Rng) -> Option<Fitted> {
+    let n = ctx.samples.len();
+    let stride = n.div_ceil(300);
+    let subsample: Vec<usize> = (0..n).step_by(stride).collect();
+    let mut scratch = Vec::new();
+    let mut best: Option<(f64, Model)> = None;
+    for _ in 0..ctx.options.consensus_iterations {
+        let Some(m) = hypothesis(kind, ctx, rng) else {
+            continue;
+        };
+        let sc = score(&m, ctx, &subsample, &mut scratch);
+        if sc.is_finite() && best.as_ref().is_none_or(|(b, _)| sc > *b) {
+            best = Some((sc, m));
+        }
+    }
+    let mut model = best?.1;
+    let all = vec![true; n];
+    let mut centroid = inlier_centroid(ctx, &all);
+    model.slide_anchor_to(&centroid);
+
+    // Robust start for the noise scales: the hypothesis' median error.
+    let mut states = Vec::with_capacity(n);
+    project_all(&model, ctx, ctx.sigma0, &mut states);
+    let (cp, cr) = dof_split(&model, ctx.sigma0, &centroid);
+    let errors: Vec<(f64, f64)> = ctx
+        .samples
+        .iter()
+        .zip(&states)
+        .map(|(s, &q)| model.errors(s, q))
+        .collect();
+    let mut ep: Vec<f64> = errors.iter().map(|e| e.0.sqrt()).collect();
+    let mut er: Vec<f64> = errors.iter().map(|e| e.1.sqrt()).collect();
+    let mut noise = Noise {
+        sigma_p: (median(&mut ep) / chi_median(cp)).max(ctx.min_sigma.sigma_p),
+        sigma_r: (median(&mut er) / chi_median(cr)).max(ctx.min_sigma.sigma_r),
+    };
+    let max_gamma = ctx.options.max_outlier_fraction.max(1e-9);
+    let mut gamma = 0.1_f64.min(max_gamma).max(1e-9);
+    let min_inliers = model.n_params() + 3;
+    // EM on at most ~600 samples (every k-th), then one E-step and the final refinement on
+    // all of them.
+    let em_stride = n.div_ceil(600);
+    let active: Vec<bool> = (0..n).map(|i| i % em_stride == 0).collect();
+    let mut inliers = active.clone();
+    let mut weights = vec![0.0; n];
+    for iteration in 0..15 {
+        let mut new_inliers = e_step(
+            &model,
+            ctx,
+            &states,
+            &inliers,
+            &active,
+            noise,
+            gamma,
+            &mut weights,
+        );
+        if new_inliers.iter().filter(|v| **v).count() < min_inliers {
+            // A model that explains almost nothing (rigid on a moving track): fit it to
+            // everything, so that it still has a likelihood to compare.
+            new_inliers.clone_from(&active);
+            weights
+                .iter_mut()
+                .zip(&active)
+                .for_each(|(w, a)| *w = f64::from(u8::from(*a)));
+        }
+        // M-step: noise scales and outlier ratio, then the model.
+        let (new_noise, new_gamma) = m_step(
+            &model, ctx, &states, &active, &weights, noise, &centroid, max_gamma,
+        );
+        let stable = iteration > 0
+            && new_inliers == inliers
+            && (new_noise.sigma_p / noise.sigma_p - 1.0).abs() < 1e-2
+            && (new_noise.sigma_r / noise.sigma_r - 1.0).abs() < 1e-2;
+        inliers = new_inliers;
+        noise = new_noise;
+        gamma = new_gamma;
+        centroid = inlier_centroid(ctx, &inliers);
+        if stable {
+            break;
+        }
+        lm::refine(
+            &mut model,
+            &mut states,
+            ctx.samples,
+            &inliers,
+            noise,
+            &centroid,
+            2,
+        );
+        project_outliers(&model, ctx, noise, &mut states, &inliers);
+    }
+    let everything = vec![true; n];
+    if em_stride > 1 {
+        project_outliers(
+            &model,
+            ctx,
+            noise,
+            &mut states,
+            &active.iter().map(|a| !a).collect::<Vec<_>>(),
+        );
+        inliers = e_step(
+            &model,
+            ctx,
+            &states,
+            &inliers,
+            &everything,
+            noise,
+            gamma,
+            &mut weights,
+        );
+        if inliers.iter().filter(|v| **v).count() < min_inliers {
+            inliers.clone_from(&everything);
+        }
+        centroid = inlier_centroid(ctx, &inliers);
+    }
+    let refined = lm::refine(
+        &mut model,
+        &mut states,
+        ctx.samples,
+        &inliers,
+        noise,
+        &centroid,
+        12,
+    );
+    project_outliers(&model, ctx, noise, &mut states, &inliers);
+    if model.kind == JointKind::Revolute {
+        unwrap_by_inliers(&mut states, &inliers);
+    }
+    let (lo, hi) = inlier_range(&states, &inliers);
+    let density = Density::new(&model, noise, if hi > lo { hi - lo } else { 0.0 });
+    let log_likelihood = (0..n)
+        .map(|i| {
+            let (ep, er) = model.errors(&ctx.samples[i], states[i]);
+            mixture(density.ln(ep, er), ctx.ln_outlier, gamma).0
+        })
+        .sum();
+    Some(Fitted {
+        model,
+        states,
+        inliers,
+        noise,
+        log_likelihood,
+        refined,
+        centroid,
+    })
+}
+
+/// The point of the model's axis line nearest `centroid`.
+fn anchor_of(
+    m: &Model,
+    centroid: &Vector3<f64>,
+    reference_in_child: &Vector3<f64>,
+) -> Vector3<f64> {
+    let base = match m.kind {
+        JointKind::Prismatic => m.p0 + m.r0 * reference_in_child,
+        _ => m.anchor,
+    };
+    base + m.axis * (centroid - base).dot(&m.axis)
+}
+
+/// Axis and anchor 1σ (radians, metres) from the parameter covariance.
+fn axis_uncertainty(
+    m: &Model,
+    covariance: &DMatrix<f64>,
+    centroid: &Vector3<f64>,
+    reference_in_child: &Vector3<f64>,
+) -> (f64, f64) {
+    let p = m.n_params();
+    let h = 1e-7;
+    let mut j_axis = DMatrix::zeros(3, p);
+    let mut j_anchor = DMatrix::zeros(3, p);
+    let mut delta = vec![0.0; p];
+    for k in 0..p {
+        delta[k] = h;
+        let plus = m.perturb(&delta);
+        delta[k] = -h;
+        let minus = m.perturb(&delta);
+        delta[k] = 0.0;
+        let da = (plus.axis - minus.axis) / (2.0 * h);
+        let dx = (anchor_of(&plus, centroid, reference_in_child)
+            - anchor_of(&minus, centroid, reference_in_child))
+            / (2.0 * h);
+        // Only the anchor's motion across the axis moves the axis line.
+        let dx = dx - m.axis * dx.dot(&m.axis);
+        for c in 0..3 {
+            j_axis[(c, k)] = da[c];
+            j_anchor[(c, k)] = dx[c];
+        }
+    }
+    let axis_cov = &j_axis * covariance * j_axis.transpose();
+    let anchor_cov = &j_anchor * covariance * j_anchor.transpose();
+    (
+        axis_cov.trace().max(0.0).sqrt(),
+        anchor_cov.trace().max(0.0).sqrt(),
+    )
+}
+
+fn finish(
+    kind: JointKind,
+    mut fit: Fitted,
+    ctx: &Context<'_>,
+    track: &PoseTrack,
+    candidates: Vec<CandidateFit>,
+    bic_margin: Option<f64>,
+) -> JointFit {
+    let n = fit.states.len();
+    let residual_rms_mm = rms(&fit, ctx.samples, false) * 1e3;
+    let residual_rms_deg = ctx
+        .with_rot
+        .then(|| rms(&fit, ctx.samples, true).to_degrees());
+    let outlier_fraction = outlier_fraction_of(&fit.inliers);
+    let sigma_position_mm = fit.noise.sigma_p * 1e3;
+    let sigma_rotation_deg = ctx.with_rot.then(|| fit.noise.sigma_r.to_degrees());
+    if kind == JointKind::Rigid {
+        return JointFit {
+            kind,
+            axis: None,
+            states: vec![0.0; n],
+            observed_range: [0.0, 0.0],
+            state_sigma: 0.0,
+            residual_rms_mm,
+            residual_rms_deg,
+            sigma_position_mm,
+            sigma_rotation_deg,
+            outlier_fraction,
+            inliers: fit.inliers,
+            candidates,
+            bic_margin,
+            operations: Vec::new(),
+        };
+    }
+    // Honest scale: the reduced chi-square, inflated for residuals correlated in time.
+    let refined = &fit.refined;
+    let chi2 = if refined.dof > 0.0 {
+        refined.cost / refined.dof
+    } else {
+        1.0
+    };
+    let rho = refined.autocorrelation.clamp(0.0, 0.95);
+    let scale = chi2 * (1.0 + rho) / (1.0 - rho);
+    let covariance = refined
+        .schur
+        .clone()
+        .pseudo_inverse(1e-12)
+        .unwrap_or_else(|_| {
+            DMatrix::from_element(fit.model.n_params(), fit.model.n_params(), f64::INFINITY)
+        })
+        * scale;
+    let (axis_sigma_rad, anchor_sigma_m) = axis_uncertainty(
+        &fit.model,
+        &covariance,
+        &fit.centroid,
+        &ctx.reference_in_child,
+    );
+    let state_sigma = (scale / state_information(&fit.model, fit.noise)).sqrt();
+
+    // Zero at the first sample (first inlier).
+    let first = fit.inliers.iter().position(|v| *v).unwrap_or(0);
+    let zero = fit.states[first];
+    for q in &mut fit.states {
+        *q -= zero;
+    }
+    let floor = match kind {
+        JointKind::Prismatic => ctx.options.onset.min_threshold_m,
+        _ => ctx.options.onset.min_threshold_rad,
+    };
+    let threshold = (ctx.options.onset.sigmas * state_sigma).max(floor);
+    let mut operations = onset::detect(
+        &fit.states,
+        &fit.inliers,
+        track.timestamps_ns(),
+        threshold,
+        &ctx.options.onset,
+    );
+    // Where the joint rests at the start, its zero is the mean state of that rest, which is
+    // the first sample's state with less noise.
+    if let Some(onset_sample) = operations.first().map(|op| op.onset_sample) {
+        let rest: Vec<f64> = (first..onset_sample)
+            .filter(|&i| fit.inliers[i])
+            .map(|i| fit.states[i])
+            .collect();
+        if rest.len() > 1 {
+            #[allow(clippy::cast_precision_loss)]
+            let mean = rest.iter().sum::<f64>() / rest.len() as f64;
+            for q in &mut fit.states {
+                *q -= mean;
+            }
+            operations = onset::detect(
+                &fit.states,
+                &fit.inliers,
+                track.timestamps_ns(),
+                threshold,
+                &ctx.options.onset,
+            );
+        }
+    }
+    // Sign: the first operation moves positive.
+    let direction = operations.first().map_or_else(
+        || {
+            fit.states
+                .iter()
+                .zip(&fit.inliers)
+                .filter(|(_, i)| **i)
+                .map(|(q, _)| *q)
+                .max_by(|a, b| a.abs().total_cmp(&b.abs()))
+                .unwrap_or(0.0)
+        },
+        |op| fit.states[op.onset_sample] - op.from_state,
+    );
+    let mut axis = fit.model.axis;
+    if direction < 0.0 {
+        axis = -axis;
+        for q in &mut fit.states {
+            *q = -*q;
+        }
+        for op in &mut operations {
+            op.from_state = -op.from_state;
+            op.to_state = -op.to_state;
+        }
+    }
+    let (lo, hi) = inlier_range(&fit.states, &fit.inliers);
+    let anchor = anchor_of(&fit.model, &fit.centroid, &ctx.reference_in_child);
+    JointFit {
+        kind,
+        axis: Some(JointAxis {
+            direction: Unit::new_normalize(axis),
+            anchor_m: Point3::from(anchor),
+            axis_sigma_deg: axis_sigma_rad.to_degrees(),
+            anchor_sigma_mm: anchor_sigma_m * 1e3,
+        }),
+        states: fit.states,
+        observed_range: [lo, hi],
+        state_sigma,
+        residual_rms_mm,
+        residual_rms_deg,
+        sigma_position_mm,
+        sigma_rotation_deg,
+        outlier_fraction,
+        inliers: fit.inliers,
+        candidates,
+        bic_margin,
+        operations,
+    }
+}
+
+/// E-step over the `active` samples: inlier posteriors into `weights`, and the inlier flags
+/// (`w > ½`; inactive samples are not inliers).
+#[allow(clippy::too_many_arguments)]
+fn e_step(
+    model: &Model,
+    ctx: &Context<'_>,
+    states: &[f64],
+    inliers: &[bool],
+    active: &[bool],
+    noise: Noise,
+    gamma: f64,
+    weights: &mut [f64],
+) -> Vec<bool> {
+    let (lo, hi) = inlier_range(states, inliers);
+    let density = Density::new(model, noise, if hi > lo { hi - lo } else { 0.0 });
+    let mut flags = vec![false; states.len()];
+    for i in 0..states.len() {
+        if !active[i] {
+            weights[i] = 0.0;
+            continue;
+        }
+        let (ep, er) = model.errors(&ctx.samples[i], states[i]);
+        let (_, w) = mixture(density.ln(ep, er), ctx.ln_outlier, gamma);
+        weights[i] = w;
+        flags[i] = w > 0.5;
+    }
+    flags
+}
+
+/// M-step for the noise scales and the outlier ratio over the `active` samples.
+#[allow(clippy::too_many_arguments)]
+fn m_step(
+    model: &Model,
+    ctx: &Context<'_>,
+    states: &[f64],
+    active: &[bool],
+    weights: &[f64],
+    noise: Noise,
+    centroid: &Vector3<f64>,
+    max_gamma: f64,
+) -> (Noise, f64) {
+    let (cp, cr) = dof_split(model, noise, centroid);
+    let (mut sp, mut sr, mut ws, mut count) = (0.0, 0.0, 0.0, 0.0);
+    let mut abs_p = Vec::with_capacity(states.len());
+    let mut abs_r = Vec::with_capacity(states.len());
+    for i in 0..states.len() {
+        if !active[i] {
+            continue;
+        }
+        let (ep, er) = model.errors(&ctx.samples[i], states[i]);
+        sp += weights[i] * ep;
+        sr += weights[i] * er;
+        ws += weights[i];
+        count += 1.0;
+        abs_p.push(ep.sqrt());
+        abs_r.push(er.sqrt());
+    }
+    // Never below the robust (median) scale: real residuals are heavier-tailed than a
+    // Gaussian, and a mixture would otherwise shrink σ and call half the track outliers.
+    let robust_p = median(&mut abs_p) / chi_median(cp);
+    let robust_r = median(&mut abs_r) / chi_median(cr);
+    let new_noise = Noise {
+        sigma_p: (sp / (cp * ws))
+            .sqrt()
+            .max(robust_p)
+            .max(ctx.min_sigma.sigma_p),
+        sigma_r: if ctx.with_rot {
+            (sr / (cr * ws))
+                .sqrt()
+                .max(robust_r)
+                .max(ctx.min_sigma.sigma_r)
+        } else {
+            noise.sigma_r
+        },
+    };
+    (new_noise, (1.0 - ws / count).clamp(1e-9, max_gamma))
+}

@@ -1,0 +1,79 @@
+//! Annotation of articulated-object demonstrations: the joint fitter, and the reader of plain
+//! pose tracks.
+//!
+//! [`fit_joint`] takes a [`PoseTrack`] of one link relative to its parent (full poses, or only
+//! the positions of a point on the link) and returns a [`JointFit`]: the joint type, its axis,
+//! anchor and their 1σ uncertainties, per-sample states, the observed range, residuals,
+//! outliers, the BIC of every candidate model and the operations (motion onsets) that order
+//! joints.
+//!
+//! ```no_run
+//! use pokenet_annotate::{FitOptions, PoseTrack, fit_joint};
+//! let track = PoseTrack::load("drawer.log")?;
+//! let fit = fit_joint(&track, &FitOptions::default())?;
+//! println!("{} joint, axis {:?}", fit.kind, fit.axis.map(|a| a.direction));
+//! # Ok::<(), pokenet_annotate::AnnotateError>(())
+//! ```
+//!
+//! # Method
+//! 1. **Sample consensus** per candidate (rigid, prismatic, revolute): hypotheses from minimal
+//!    sets (1 sample; 2 positions for prismatic; 3 positions or 2 full poses for revolute),
+//!    scored MLESAC-style by the log-likelihood of a Gaussian inlier / uniform outlier mixture
+//!    whose outlier ratio is re-estimated by EM.
+//! 2. **EM with Levenberg–Marquardt**: inlier posteriors, then noise scales and outlier
+//!    ratio, then the model and every inlier's state refined jointly (states eliminated by the
+//!    Schur complement). Noise scales never drop below the robust median-based scale.
+//! 3. **Choice** by BIC, `−2 ln L + k ln n`, with the per-sample state marginalised over the
+//!    observed range (so it is not counted in `k`), behind a **minimum-motion gate**: a track
+//!    that moves less than [`FitOptions::min_travel_m`] and turns less than
+//!    [`FitOptions::min_rotation_rad`] is rigid; a prismatic joint needs that travel, a
+//!    revolute one that rotation (or [`FitOptions::min_rotation_position_only_rad`] of bend
+//!    for a position-only track).
+//! 4. **Uncertainty** from the refined fit's covariance, `s²·(JᵀJ)⁻¹` with the states
+//!    eliminated, scaled by the reduced chi-square `s²` and inflated by `(1+ρ)/(1−ρ)` for the
+//!    lag-1 autocorrelation `ρ` of the residuals (filtered or drifting tracks).
+//! 5. **States, sign, operations**: see the conventions.
+//!
+//! # Conventions
+//! - **Frames**: a track holds `parent_from_child` (a
+//!   [`pokenet_geom::Transform`]`<`[`ParentLink`]`, `[`ChildLink`]`>`): the child's origin and
+//!   orientation in the parent's
+//!   frame; a position-only track holds a point fixed on the child, in the parent frame. Every
+//!   output (axis, anchor) is in the parent frame.
+//! - **Units**: metres, radians and nanoseconds in values; uncertainties and residuals are
+//!   reported in millimetres and degrees, and their names say so (`_mm`, `_deg`).
+//! - **Axis sign**: chosen so that the first operation moves the state positive. Prismatic:
+//!   positive states move the child along the axis. Revolute: positive states turn the child
+//!   about the axis by the right-hand rule.
+//! - **State zero**: the first sample (the first inlier if sample 0 is an outlier; where the
+//!   joint rests at the start, the mean state of that rest). States are continuous (revolute
+//!   states are unwrapped, so they may pass ±π).
+//! - **Anchor**: the point of the axis line nearest the centroid of the reference point's
+//!   inlier positions (the tracked point, the child origin, or
+//!   [`FitOptions::reference_point_in_child_m`]).
+//! - **Uncertainties** are the root of the trace of the 2×2 covariance across the axis: the
+//!   RMS angle between fitted and true axis, and the RMS distance of the true axis line from
+//!   the anchor. Both are 1σ.
+//! - **Observed range** is what the demonstration showed, not the mechanism's limits.
+//! - **Operations**: the joint starts moving when its state stays more than
+//!   [`OnsetOptions::sigmas`] state σ from the rest state for [`OnsetOptions::hold_samples`]
+//!   inlier samples; it rests again when [`OnsetOptions::rest_samples`] inliers stay within
+//!   that threshold of each other.
+//! - **Determinism**: the sample consensus draws from `ChaCha8` seeded by
+//!   [`FitOptions::seed`]; the same track and options give the same fit.
+
+mod error;
+mod fit;
+mod lm;
+mod model;
+mod onset;
+mod track;
+
+pub use error::AnnotateError;
+pub use fit::{CandidateFit, FitOptions, JointAxis, JointFit, fit_joint};
+pub use model::JointKind;
+pub use onset::{OnsetOptions, Operation};
+pub use track::{ChildLink, ParentLink, PoseTrack};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,510 @@
+//! Fits of simulated tracks with known joints: accuracy, honesty of the uncertainties, sign
+//! convention, onsets, speed.
+
+use std::f64::consts::PI;
+
+use nalgebra::{Point3, Unit, UnitQuaternion, Vector3};
+use pokenet_geom::Transform;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::{ChildLink, FitOptions, JointFit, JointKind, ParentLink, PoseTrack, fit_joint};
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(1e-300);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * PI * u2).cos()
+}
+
+fn random_unit(rng: &mut ChaCha8Rng) -> Vector3<f64> {
+    loop {
+        let v = Vector3::new(gauss(rng), gauss(rng), gauss(rng));
+        if let Some(u) = v.try_normalize(1e-6) {
+            return u;
+        }
+    }
+}
+
+fn smoothstep(x: f64) -> f64 {
+    let x = x.clamp(0.0, 1.0);
+    x * x * (3.0 - 2.0 * x)
+}
+
+/// A simulated demonstration and what it should give.
+struct Sim {
+    track: PoseTrack,
+    kind: JointKind,
+    /// The axis the fit should report (sign by the convention).
+    axis: Vector3<f64>,
+    /// A point of the true axis line (revolute) or of the tracked point's path (prismatic).
+    line_point: Vector3<f64>,
+    /// True states relative to the first sample, signed by the convention.
+    states: Vec<f64>,
+    /// Indices of samples replaced by outliers.
+    outliers: Vec<bool>,
+}
+
+struct SimSettings {
+    kind: JointKind,
+    with_rot: bool,
+    samples: usize,
+    sigma_p: f64,
+    sigma_r: f64,
+    outlier_fraction: f64,
+    /// Open in the negative direction of the generating axis.
+    open_negative: bool,
+}
+
+impl SimSettings {
+    fn new(kind: JointKind, with_rot: bool) -> Self {
+        Self {
+            kind,
+            with_rot,
+            samples: 300,
+            sigma_p: 0.001,
+            sigma_r: 0.3_f64.to_radians(),
+            outlier_fraction: 0.1,
+            open_negative: false,
+        }
+    }
+}
+
+/// State profile in units of the full range: rest, open, rest, partly close, rest.
+fn profile(n: usize) -> Vec<f64> {
+    #[allow(clippy::cast_precision_loss)]
+    (0..n)
+        .map(|i| {
+            let t = i as f64 / n as f64;
+            if t < 0.1 {
+                0.0
+            } else if t < 0.5 {
+                smoothstep((t - 0.1) / 0.4)
+            } else if t < 0.65 {
+                1.0
+            } else if t < 0.85 {
+                1.0 - 0.4 * smoothstep((t - 0.65) / 0.2)
+            } else {
+                0.6
+            }
+        })
+        .collect()
+}
+
+fn simulate(settings: &SimSettings, seed: u64) -> Sim {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let axis = random_unit(&mut rng);
+    let anchor = Vector3::new(
+        rng.random_range(-0.5..0.5),
+        rng.random_range(-0.5..0.5),
+        rng.random_range(0.5..1.5),
+    );
+    let r0 = UnitQuaternion::from_scaled_axis(random_unit(&mut rng) * rng.random_range(0.0..PI));
+    // Child origin: off the axis by 0.2–0.6 m.
+    let (e1, _) = crate::model::tangent_basis(&axis);
+    let radial = UnitQuaternion::from_axis_angle(
+        &Unit::new_unchecked(axis),
+        rng.random_range(0.0..2.0 * PI),
+    ) * e1;
+    let p0 = anchor + radial * rng.random_range(0.2..0.6) + axis * rng.random_range(-0.2..0.2);
+    let full = match settings.kind {
+        JointKind::Revolute => rng.random_range(40.0_f64..100.0).to_radians(),
+        JointKind::Prismatic => rng.random_range(0.15..0.4),
+        JointKind::Rigid => 0.0,
+    };
+    let sign = if settings.open_negative { -1.0 } else { 1.0 };
+    let unit = Unit::new_unchecked(axis);
+    let prof = profile(settings.samples);
+    let mut poses = Vec::new();
+    let mut outliers = Vec::new();
+    let mut states = Vec::new();
+    for &f in &prof {
+        let q = sign * full * f;
+        states.push(full * f);
+        let (p, r) = match settings.kind {
+            JointKind::Rigid => (p0, r0),
+            JointKind::Prismatic => (p0 + axis * q, r0),
+            JointKind::Revolute => {
+                let rot = UnitQuaternion::from_axis_angle(&unit, q);
+                (anchor + rot * (p0 - anchor), rot * r0)
+            }
+        };
+        let is_outlier = rng.random::<f64>() < settings.outlier_fraction;
+        let (p, r) = if is_outlier {
+            let jump = random_unit(&mut rng) * rng.random_range(0.03..0.3);
+            let turn =
+                UnitQuaternion::from_scaled_axis(random_unit(&mut rng) * rng.random_range(0.1..PI));
+            (p + jump, turn * r)
+        } else {
+            let dp =
+                Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * settings.sigma_p;
+            let dr =
+                Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * settings.sigma_r;
+            (p + dp, UnitQuaternion::from_scaled_axis(dr) * r)
+        };
+        outliers.push(is_outlier);
+        poses.push(Transform::<ParentLink, ChildLink>::from_parts(p, r));
+    }
+    let track = if settings.with_rot {
+        PoseTrack::from_poses(&poses).unwrap()
+    } else {
+        PoseTrack::from_positions(
+            poses
+                .iter()
+                .map(|t| Point3::from(t.translation_m()))
+                .collect(),
+        )
+        .unwrap()
+    };
+    let line_point = match settings.kind {
+        JointKind::Prismatic => p0,
+        _ => anchor,
+    };
+    Sim {
+        track,
+        kind: settings.kind,
+        axis: axis * sign,
+        line_point,
+        states,
+        outliers,
+    }
+}
+
+/// Errors of one fit against its truth.
+struct Errors {
+    kind_ok: bool,
+    axis_deg: f64,
+    axis_sigma_deg: f64,
+    anchor_mm: f64,
+    anchor_sigma_mm: f64,
+    state_err: f64,
+    sign_ok: bool,
+    outliers_found: f64,
+    inliers_kept: f64,
+}
+
+fn evaluate(sim: &Sim, fit: &JointFit) -> Errors {
+    let mut e = Errors {
+        kind_ok: fit.kind == sim.kind,
+        axis_deg: 0.0,
+        axis_sigma_deg: 0.0,
+        anchor_mm: 0.0,
+        anchor_sigma_mm: 0.0,
+        state_err: 0.0,
+        sign_ok: true,
+        outliers_found: 0.0,
+        inliers_kept: 0.0,
+    };
+    let (mut found, mut true_out, mut kept, mut true_in) = (0.0, 0.0, 0.0, 0.0);
+    for (flag, &out) in fit.inliers.iter().zip(&sim.outliers) {
+        if out {
+            true_out += 1.0;
+            if !flag {
+                found += 1.0;
+            }
+        } else {
+            true_in += 1.0;
+            if *flag {
+                kept += 1.0;
+            }
+        }
+    }
+    e.outliers_found = if true_out > 0.0 {
+        found / true_out
+    } else {
+        1.0
+    };
+    e.inliers_kept = kept / true_in;
+    if let Some(axis) = &fit.axis {
+        let d = axis.direction.into_inner();
+        e.sign_ok = d.dot(&sim.axis) > 0.0;
+        e.axis_deg = pokenet_geom::angle_between(&d, &sim.axis)
+            .min(PI - pokenet_geom::angle_between(&d, &sim.axis))
+            .to_degrees();
+        e.axis_sigma_deg = axis.axis_sigma_deg;
+        let w = axis.anchor_m.coords - sim.line_point;
+        e.anchor_mm = (w - sim.axis * w.dot(&sim.axis)).norm() * 1e3;
+        e.anchor_sigma_mm = axis.anchor_sigma_mm;
+        let mut errors: Vec<f64> = (0..sim.states.len())
+            .filter(|&i| !sim.outliers[i] && fit.inliers[i])
+            .map(|i| (fit.states[i] - sim.states[i]).abs())
+            .collect();
+        e.state_err = percentile(&errors, 0.5);
+        errors.clear();
+    }
+    e
+}
+
+fn percentile(values: &[f64], p: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    #[allow(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        clippy::cast_precision_loss
+    )]
+    let k = ((v.len() - 1) as f64 * p).round() as usize;
+    v[k]
+}
+
+/// Fits `trials` simulated tracks; checks and prints the figures.
+fn run_trials(settings: &SimSettings, trials: u64, seed: u64) -> Vec<Errors> {
+    let options = FitOptions::default();
+    let mut all = Vec::new();
+    let start = std::time::Instant::now();
+    for t in 0..trials {
+        let sim = simulate(settings, seed + t);
+        let fit = fit_joint(&sim.track, &options).unwrap();
+        all.push(evaluate(&sim, &fit));
+    }
+    let elapsed = start.elapsed();
+    let col = |f: &dyn Fn(&Errors) -> f64| all.iter().map(f).collect::<Vec<f64>>();
+    let axis = col(&|e| e.axis_deg);
+    let anchor = col(&|e| e.anchor_mm);
+    let state = col(&|e| e.state_err);
+    #[allow(clippy::cast_precision_loss)]
+    let frac =
+        |f: &dyn Fn(&Errors) -> bool| all.iter().filter(|e| f(e)).count() as f64 / all.len() as f64;
+    let unit = if settings.kind == JointKind::Revolute {
+        ("°", 180.0 / PI)
+    } else {
+        (" mm", 1e3)
+    };
+    println!(
+        "{} {}: {} trials of {} samples (σ {:.1} mm{}, {:.0}% outliers), {:.1} ms/fit\n  \
+         type {:.0}%, sign {:.0}%, axis median {:.3}° p95 {:.3}°, anchor median {:.2} mm p95 {:.2} mm, \
+         state |error| median (per track) median {:.3}{} p95 {:.3}{}\n  \
+         within 2σ: axis {:.0}%, anchor {:.0}%; median σ axis {:.3}°, anchor {:.2} mm; \
+         outliers found {:.1}%, inliers kept {:.1}%",
+        settings.kind,
+        if settings.with_rot {
+            "full poses"
+        } else {
+            "positions"
+        },
+        trials,
+        settings.samples,
+        settings.sigma_p * 1e3,
+        if settings.with_rot {
+            format!(", {:.2}°", settings.sigma_r.to_degrees())
+        } else {
+            String::new()
+        },
+        settings.outlier_fraction * 100.0,
+        elapsed.as_secs_f64() * 1e3 / trials as f64,
+        frac(&|e| e.kind_ok) * 100.0,
+        frac(&|e| e.sign_ok) * 100.0,
+        percentile(&axis, 0.5),
+        percentile(&axis, 0.95),
+        percentile(&anchor, 0.5),
+        percentile(&anchor, 0.95),
+        percentile(&state, 0.5) * unit.1,
+        unit.0,
+        percentile(&state, 0.95) * unit.1,
+        unit.0,
+        frac(&|e| e.axis_deg <= 2.0 * e.axis_sigma_deg) * 100.0,
+        frac(&|e| e.anchor_mm <= 2.0 * e.anchor_sigma_mm) * 100.0,
+        percentile(&col(&|e| e.axis_sigma_deg), 0.5),
+        percentile(&col(&|e| e.anchor_sigma_mm), 0.5),
+        percentile(&col(&|e| e.outliers_found), 0.5) * 100.0,
+        percentile(&col(&|e| e.inliers_kept), 0.5) * 100.0,
+    );
+    all
+}
+
+fn check_moving(settings: &SimSettings, trials: u64, seed: u64, state_tol: f64) {
+    let all = run_trials(settings, trials, seed);
+    let col = |f: &dyn Fn(&Errors) -> f64| all.iter().map(f).collect::<Vec<f64>>();
+    #[allow(clippy::cast_precision_loss)]
+    let frac =
+        |f: &dyn Fn(&Errors) -> bool| all.iter().filter(|e| f(e)).count() as f64 / all.len() as f64;
+    assert!(all.iter().all(|e| e.kind_ok), "joint type wrong");
+    assert!(all.iter().all(|e| e.sign_ok), "axis sign wrong");
+    assert!(percentile(&col(&|e| e.axis_deg), 0.5) < 0.3);
+    assert!(percentile(&col(&|e| e.axis_deg), 0.95) < 1.0);
+    assert!(percentile(&col(&|e| e.anchor_mm), 0.5) < 2.0);
+    assert!(percentile(&col(&|e| e.state_err), 0.5) < state_tol);
+    assert!(
+        frac(&|e| e.axis_deg <= 2.0 * e.axis_sigma_deg) >= 0.9,
+        "axis σ not honest"
+    );
+    assert!(
+        frac(&|e| e.anchor_mm <= 2.0 * e.anchor_sigma_mm) >= 0.9,
+        "anchor σ not honest"
+    );
+    assert!(percentile(&col(&|e| e.outliers_found), 0.5) > 0.95);
+}
+
+#[test]
+fn revolute_full_poses() {
+    check_moving(
+        &SimSettings::new(JointKind::Revolute, true),
+        100,
+        1000,
+        0.3_f64.to_radians(),
+    );
+}
+
+#[test]
+fn revolute_positions_only() {
+    check_moving(
+        &SimSettings::new(JointKind::Revolute, false),
+        100,
+        2000,
+        0.3_f64.to_radians(),
+    );
+}
+
+#[test]
+fn prismatic_full_poses() {
+    check_moving(
+        &SimSettings::new(JointKind::Prismatic, true),
+        100,
+        3000,
+        0.001,
+    );
+}
+
+#[test]
+fn prismatic_positions_only() {
+    check_moving(
+        &SimSettings::new(JointKind::Prismatic, false),
+        100,
+        4000,
+        0.001,
+    );
+}
+
+#[test]
+fn rigid_tracks_are_rigid() {
+    for with_rot in [true, false] {
+        let all = run_trials(&SimSettings::new(JointKind::Rigid, with_rot), 50, 5000);
+        assert!(all.iter().all(|e| e.kind_ok), "with_rot={with_rot}");
+    }
+}
+
+#[test]
+fn fitting_is_fast() {
+    for (kind, with_rot) in [
+        (JointKind::Revolute, true),
+        (JointKind::Revolute, false),
+        (JointKind::Prismatic, true),
+        (JointKind::Prismatic, false),
+        (JointKind::Rigid, true),
+    ] {
+        let mut settings = SimSettings::new(kind, with_rot);
+        settings.samples = 3000;
+        let sim = simulate(&settings, 77);
+        let start = std::time::Instant::now();
+        let fit = fit_joint(&sim.track, &FitOptions::default()).unwrap();
+        let ms = start.elapsed().as_secs_f64() * 1e3;
+        println!("{kind} with_rot={with_rot}: 3000 samples in {ms:.1} ms");
+        assert_eq!(fit.kind, kind);
+    }
+}
+
+#[test]
+fn first_operation_moves_positive() {
+    // The door opens in the negative sense of the generating axis: the fit must report the
+    // opposite axis and positive states (right-hand rule).
+    for kind in [JointKind::Revolute, JointKind::Prismatic] {
+        for with_rot in [true, false] {
+            let mut settings = SimSettings::new(kind, with_rot);
+            settings.open_negative = true;
+            for seed in 0..10 {
+                let sim = simulate(&settings, 9000 + seed);
+                let fit = fit_joint(&sim.track, &FitOptions::default()).unwrap();
+                let e = evaluate(&sim, &fit);
+                assert!(
+                    e.kind_ok && e.sign_ok,
+                    "{kind} with_rot={with_rot} seed {seed}: {:?} {:?} {:?} {:?}",
+                    fit.kind,
+                    fit.axis,
+                    sim.axis,
+                    fit.operations
+                );
+                assert!(fit.observed_range[1] > 0.5 * fit.observed_range[1].abs().max(1e-9));
+                let first = fit.inliers.iter().position(|v| *v).unwrap();
+                let q0 = fit.states[first];
+                assert!(q0.abs() < 5.0 * fit.state_sigma + 1e-9, "{q0}");
+                let op = fit.first_onset().unwrap();
+                assert!(op.to_state > op.from_state, "{op:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn onsets_and_later_operations_are_found() {
+    let settings = SimSettings::new(JointKind::Revolute, true);
+    let sim = simulate(&settings, 4242);
+    let times: Vec<i64> = (0..settings.samples as i64)
+        .map(|i| 1_000_000_000 + i * 33_333_333)
+        .collect();
+    let track = sim.track.clone().with_timestamps_ns(times.clone()).unwrap();
+    let fit = fit_joint(&track, &FitOptions::default()).unwrap();
+    // The profile: rest to 10%, open to 50%, rest to 65%, close 40% to 85%, rest.
+    assert_eq!(fit.operations.len(), 2, "{:?}", fit.operations);
+    let (a, b) = (fit.operations[0], fit.operations[1]);
+    println!("operations: {a:?}\n            {b:?}");
+    assert!((30..=42).contains(&a.onset_sample), "{a:?}");
+    assert_eq!(a.onset_time_ns, Some(times[a.onset_sample]));
+    assert!((135..=160).contains(&a.end_sample.unwrap()), "{a:?}");
+    assert!((195..=210).contains(&b.onset_sample), "{b:?}");
+    assert!(b.to_state < a.to_state);
+    let full = sim.states[160];
+    assert!(
+        (a.to_state - full).abs() < 0.3_f64.to_radians(),
+        "{a:?} vs {full}"
+    );
+}
+
+#[test]
+fn bad_tracks_and_options_are_errors() {
+    let short = PoseTrack::from_positions(vec![Point3::origin(); 3]).unwrap();
+    let err = fit_joint(&short, &FitOptions::default()).unwrap_err();
+    assert!(
+        matches!(err, crate::AnnotateError::TooFewSamples { found: 3, .. }),
+        "{err}"
+    );
+    let track = PoseTrack::from_positions(vec![Point3::origin(); 20]).unwrap();
+    let options = FitOptions {
+        reference_point_in_child_m: Some(Point3::new(0.1, 0.0, 0.0)),
+        ..FitOptions::default()
+    };
+    assert!(matches!(
+        fit_joint(&track, &options),
+        Err(crate::AnnotateError::InvalidOptions(_))
+    ));
+    let options = FitOptions {
+        min_travel_m: f64::NAN,
+        ..FitOptions::default()
+    };
+    assert!(matches!(
+        fit_joint(&track, &options),
+        Err(crate::AnnotateError::InvalidOptions(_))
+    ));
+    // A track that never moves (exactly) is rigid, not an error.
+    let fit = fit_joint(&track, &FitOptions::default()).unwrap();
+    assert_eq!(fit.kind, JointKind::Rigid);
+}
+
+#[test]
+fn reference_point_sets_the_anchor() {
+    let settings = SimSettings::new(JointKind::Revolute, true);
+    let sim = simulate(&settings, 31);
+    let reference = Point3::new(0.05, -0.1, 0.2);
+    let options = FitOptions {
+        reference_point_in_child_m: Some(reference),
+        ..FitOptions::default()
+    };
+    let fit = fit_joint(&sim.track, &options).unwrap();
+    let axis = fit.axis.unwrap();
+    // The anchor is the foot of the reference point on the axis, at every state.
+    let pose = sim.track.pose(0).unwrap();
+    let p = (pose * reference).coords - axis.anchor_m.coords;
+    assert!(
+        p.dot(&axis.direction).abs() < 0.002,
+        "{}",
+        p.dot(&axis.direction)
+    );
+}
