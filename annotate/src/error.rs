@@ -118,4 +118,87 @@ pub enum AnnotateError {
     /// Fit options that contradict each other or the track.
     #[error("invalid fit options: {0}")]
     InvalidOptions(String),
+    /// A take that cannot be annotated (unreadable, no frames, the base never seen, …).
+    #[error("{reason} (in {})", path.display())]
+    Take {
+        /// The recording.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Drawing or encoding a QA picture failed.
+    #[error("QA picture: {0}")]
+    Picture(String),
+    /// `OpenCV` failed.
+    #[error("OpenCV failed while {action}")]
+    OpenCv {
+        /// What was being done.
+        action: &'static str,
+        /// `OpenCV`'s error.
+        #[source]
+        source: opencv::Error,
+    },
+    /// A take could not be read (the capture error names the file).
+    #[error(transparent)]
+    Capture(#[from] pokenet_capture::CaptureError),
+    /// An object description breaks a rule of its format.
+    #[error("invalid object description {object_id:?}")]
+    InvalidObject {
+        /// The description's object id.
+        object_id: String,
+        /// The rule broken (naming the field).
+        #[source]
+        source: pokenet_capture::CaptureError,
+    },
+    /// An object description lists one marker id twice.
+    #[error(
+        "marker id {id} is listed twice in object {object_id:?}: on link {first_link:?} and on \
+         link {second_link:?}"
+    )]
+    DuplicateMarkerId {
+        /// The description's object id.
+        object_id: String,
+        /// The id.
+        id: u32,
+        /// The link that lists it first.
+        first_link: String,
+        /// The link that lists it again (may be the same link).
+        second_link: String,
+    },
+    /// The take was recorded without a calibrated rig and no calibrated rig was given.
+    #[error(
+        "rig {rig_id:?} is not calibrated (the take was recorded with calibrated=false or a \
+         nominal rig); pass the rig file of `pokenet calib rig` for {}", path.display()
+    )]
+    Uncalibrated {
+        /// The rig's id.
+        rig_id: String,
+        /// The take.
+        path: PathBuf,
+    },
+    /// The rig given does not fit the take (streams, image sizes, reference stream).
+    #[error("rig {rig_id:?} does not fit the take: {reason} in {}", path.display())]
+    RigMismatch {
+        /// The rig's id.
+        rig_id: String,
+        /// What does not fit.
+        reason: String,
+        /// The take.
+        path: PathBuf,
+    },
+    /// No marker of the base link is ever seen, so no pose can be given relative to it.
+    #[error(
+        "the base link {link:?} (markers {markers:?}) is never seen in {frame_sets} frame sets \
+         of {}", path.display()
+    )]
+    BaseNeverSeen {
+        /// The base link's name.
+        link: String,
+        /// Its marker ids.
+        markers: Vec<u32>,
+        /// Frame sets searched.
+        frame_sets: usize,
+        /// The take.
+        path: PathBuf,
+    },
 }

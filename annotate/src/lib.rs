@@ -1,5 +1,7 @@
-//! Annotation of articulated-object demonstrations: the joint fitter, and the reader of plain
-//! pose tracks.
+//! Annotation of articulated-object demonstrations: marker tracking ([`track_take`]), the joint
+//! fitter ([`fit_joint`]) with the reader of plain pose tracks, a take's labels
+//! ([`annotate_take`], [`Labels`] with CSV and URDF exports, [`qa_pictures`]) and their
+//! evaluation against the virtual lab's truth ([`evaluate`]).
 //!
 //! [`fit_joint`] takes a [`PoseTrack`] of one link relative to its parent (full poses, or only
 //! the positions of a point on the link) and returns a [`JointFit`]: the joint type, its axis,
@@ -63,17 +65,32 @@
 //!   [`FitOptions::seed`]; the same track and options give the same fit.
 
 mod error;
+mod eval;
 mod fit;
+mod labels;
 mod lm;
 mod model;
 mod onset;
+mod pipeline;
+mod qa;
 mod track;
+mod tracking;
 
 pub use error::AnnotateError;
+pub use eval::{JointEval, TakeEval, evaluate};
 pub use fit::{CandidateFit, FitOptions, JointAxis, JointFit, fit_joint};
+pub use labels::{
+    InputFile, JointLabel, LABELS_SCHEMA, LABELS_VERSION, Labels, LinkLabel, OperationLabel, Qa,
+    TakeInfo,
+};
 pub use model::JointKind;
 pub use onset::{OnsetOptions, Operation};
+pub use pipeline::{AnnotateOptions, TakeAnnotation, annotate_take, sha256_file};
+pub use qa::qa_pictures;
 pub use track::{ChildLink, ParentLink, PoseTrack};
+pub use tracking::{
+    LinkTracking, RecordingCheck, TrackOptions, TrackedFrame, Tracking, check_recording, track_take,
+};
 
 #[cfg(test)]
 mod tests;

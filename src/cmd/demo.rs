@@ -1,6 +1,7 @@
 //! `pokenet demo`: the whole pipeline on the virtual lab, as far as it exists today: film a
 //! calibration board and calibrate the rig from it (checked against the lab's truth), then record
-//! a few takes of different objects with the same rig and inspect them.
+//! a few takes of different objects with the same rig, inspect them, label them (marker
+//! tracking and joint fitting) and compare the labels with the truth.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -97,6 +98,111 @@ struct ExtrinsicCheck {
 struct Summary {
     calibration: CalibrationSummary,
     takes: Vec<TakeSummary>,
+    annotation: Vec<AnnotationSummary>,
+}
+
+/// One take's labels against the lab's truth (or why it has none).
+#[derive(Debug, Serialize)]
+struct AnnotationSummary {
+    recording: PathBuf,
+    labels: Option<PathBuf>,
+    evaluation: Option<pokenet_annotate::TakeEval>,
+    error: Option<String>,
+}
+
+/// Labels every take with the calibrated rig and compares the labels with the truth.
+fn annotate_takes(
+    args: &Args,
+    takes: &[TakeSummary],
+    rig_file: &std::path::Path,
+) -> Vec<AnnotationSummary> {
+    let bar = progress::bar(takes.len() as u64, "4/4 annotate takes", "takes", args.json);
+    let out = takes
+        .iter()
+        .map(|t| {
+            let stem = t
+                .recording
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let dir = args.out.join("labels").join(stem);
+            let result = super::annotate::label_one(
+                &t.recording,
+                Some(rig_file),
+                None,
+                None,
+                &dir,
+                &|_, _| {},
+            )
+            .and_then(|labels| {
+                let truth = GroundTruth::load(&truth_path(&t.recording))?;
+                Ok(pokenet_annotate::evaluate(&labels, &truth))
+            });
+            bar.inc(1);
+            match result {
+                Ok(evaluation) => AnnotationSummary {
+                    recording: t.recording.clone(),
+                    labels: Some(dir.join("labels.json")),
+                    evaluation,
+                    error: None,
+                },
+                Err(e) => AnnotationSummary {
+                    recording: t.recording.clone(),
+                    labels: None,
+                    evaluation: None,
+                    error: Some(format!("{e:#}")),
+                },
+            }
+        })
+        .collect();
+    bar.finish_and_clear();
+    out
+}
+
+fn annotation_text(rows: &[AnnotationSummary]) -> String {
+    let f = |v: Option<f64>, d: usize| v.map_or_else(|| "-".into(), |v| format!("{v:.d$}"));
+    let mut table_rows = Vec::new();
+    for r in rows {
+        let name = r
+            .recording
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        if let Some(e) = &r.evaluation {
+            for j in &e.joints {
+                table_rows.push(vec![
+                    name.clone(),
+                    j.joint.clone(),
+                    j.true_kind.to_string(),
+                    j.kind.map_or_else(|| "missing".into(), |k| k.to_string()),
+                    f(j.axis_deg, 2),
+                    f(j.anchor_mm, 1),
+                    f(j.state_error, 2),
+                ]);
+            }
+        }
+    }
+    let mut text =
+        String::from("labels against the virtual lab's truth (labels in demo-out/labels/)\n");
+    text += &table(
+        &[
+            "TAKE",
+            "JOINT",
+            "TRUE",
+            "LABELLED",
+            "AXIS_ERR_DEG",
+            "ANCHOR_ERR_MM",
+            "STATE_ERR_DEG_MM",
+        ],
+        table_rows,
+        &[4, 5, 6],
+    );
+    for r in rows {
+        if let Some(err) = &r.error {
+            text += &format!("  ! {err}\n");
+        }
+    }
+    text
 }
 
 /// Films a board with the demo's rig, calibrates the rig from it and compares with the truth.
@@ -108,7 +214,7 @@ fn calibrate(args: &Args, dir: &std::path::Path) -> anyhow::Result<CalibrationSu
     config.capture.writer.color_encoding = ColorEncoding::Mono8;
     config.board_motion.poses = args.board_poses;
     let recording = dir.join("board.mcap");
-    let bar = progress::bar(0, "1/3 simulate board", "frame sets", args.json);
+    let bar = progress::bar(0, "1/4 simulate board", "frame sets", args.json);
     let report = simulate(&config, &recording, &|p: Progress| {
         bar.set_length(p.total);
         bar.set_position(p.done);
@@ -118,7 +224,7 @@ fn calibrate(args: &Args, dir: &std::path::Path) -> anyhow::Result<CalibrationSu
     let source = RecordingRig::open(&report.recording)?;
     let bar = progress::bar(
         report.frame_sets,
-        "2/3 calibrate rig",
+        "2/4 calibrate rig",
         "frame sets",
         args.json,
     );
@@ -130,7 +236,7 @@ fn calibrate(args: &Args, dir: &std::path::Path) -> anyhow::Result<CalibrationSu
         &|n| {
             bar.set_position(n as u64);
             if n as u64 >= report.frame_sets {
-                progress::busy(&bar, "2/3 calibrate rig");
+                progress::busy(&bar, "2/4 calibrate rig");
             }
         },
     )
@@ -261,7 +367,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         let recording = takes_dir.join(format!("{category}-{seed:04}_take001.mcap"));
         let bar = progress::bar(
             0,
-            &format!("3/3 simulate {category}"),
+            &format!("3/4 simulate {category}"),
             "frame sets",
             args.json,
         );
@@ -296,10 +402,12 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
             simulated_in_s: report.timing.wall_s,
         });
     }
+    let annotation = annotate_takes(args, &summaries, &calibration.rig_file);
     if args.json {
         print_json(&Summary {
             calibration,
             takes: summaries,
+            annotation,
         })?;
         return Ok(ExitCode::SUCCESS);
     }
@@ -354,6 +462,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     println!(
         "frames and dropped frames per stream ({streams}); each take has a .truth.json beside it"
     );
+    println!();
+    print_text(&annotation_text(&annotation))?;
     println!(
         "next: `pokenet inspect {}` for the full report",
         summaries

@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::Subcommand;
 use serde::Serialize;
 
+mod annotate;
 mod bench;
 mod calib;
 mod capture;
@@ -23,6 +24,9 @@ pub enum Command {
     Sim(Box<sim::Args>),
     /// Report on a recording: streams, frames, duration, dropped frames, metadata.
     Inspect(inspect::Args),
+    /// Annotation: label takes (tracking, joint fitting), in batches; fit plain pose tracks; evaluate.
+    #[command(subcommand)]
+    Annotate(annotate::Annotate),
     /// Calibration: print boards, calibrate camera intrinsics and the rig.
     #[command(subcommand)]
     Calib(calib::Calib),
@@ -40,6 +44,7 @@ pub fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Demo(args) => demo::run(&args),
         Command::Sim(args) => sim::run(&args),
         Command::Inspect(args) => inspect::run(&args),
+        Command::Annotate(annotate) => annotate::run(&annotate),
         Command::Calib(calib) => calib::run(&calib),
         Command::Capture(capture) => capture::run(&capture),
         Command::Bench(bench) => bench::run(&bench),

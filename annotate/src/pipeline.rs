@@ -1,0 +1,453 @@
+//! One take from recording to labels: tracking, the kinematic tree, a joint per movable link,
+//! and the labels with their QA.
+
+use std::path::Path;
+
+use nalgebra::{Point3, Vector3};
+use pokenet_capture::{ObjectDescription, Take};
+use pokenet_geom::Rig;
+use pokenet_geom::frame::Link;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::labels::{
+    InputFile, JointLabel, LABELS_SCHEMA, LABELS_VERSION, Labels, LinkLabel, OperationLabel, Qa,
+    TakeInfo,
+};
+use crate::{
+    AnnotateError, ChildLink, FitOptions, JointFit, JointKind, ParentLink, PoseTrack, TrackOptions,
+    Tracking, fit_joint, track_take,
+};
+
+/// How a take is annotated.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AnnotateOptions {
+    /// Marker tracking.
+    pub track: TrackOptions,
+    /// The joint fitter.
+    pub fit: FitOptions,
+    /// Warn when a link is seen in fewer than this share of the frames.
+    pub min_seen_fraction: f64,
+    /// Warn when the chosen model beats the runner-up by less BIC than this.
+    pub weak_bic_margin: f64,
+    /// Warn when more than this share of a joint's samples are outliers.
+    pub max_outlier_fraction: f64,
+    /// A movable link is put on another movable link (a rack on a door) when its fit there has
+    /// less than this share of the residual of its fit on the base.
+    pub reparent_residual_ratio: f64,
+}
+
+impl Default for AnnotateOptions {
+    fn default() -> Self {
+        Self {
+            track: TrackOptions::default(),
+            fit: FitOptions::default(),
+            min_seen_fraction: 0.5,
+            weak_bic_margin: 10.0,
+            max_outlier_fraction: 0.1,
+            reparent_residual_ratio: 0.5,
+        }
+    }
+}
+
+/// Everything one take's annotation produced.
+#[derive(Debug, Clone)]
+pub struct TakeAnnotation {
+    /// The labels.
+    pub labels: Labels,
+    /// The link poses they came from.
+    pub tracking: Tracking,
+    /// Per joint of `labels.joints`, its fit (in the parent link's frame).
+    pub fits: Vec<JointFit>,
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String, AnnotateError> {
+    let bytes = std::fs::read(path).map_err(|source| AnnotateError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    Ok(format!("{:x}", Sha256::digest(&bytes)))
+}
+
+/// The pose track of `child` relative to `parent`: the frames where both are seen.
+fn relative_track(
+    tracking: &Tracking,
+    parent: usize,
+    child: usize,
+) -> (
+    Vec<usize>,
+    Vec<pokenet_geom::Transform<ParentLink, ChildLink>>,
+    Vec<i64>,
+) {
+    let (p, c) = (&tracking.links[parent], &tracking.links[child]);
+    let mut frames = Vec::new();
+    let mut poses = Vec::new();
+    let mut times = Vec::new();
+    // The base stands still in front of still cameras: one pose, averaged over every frame it
+    // was seen in, instead of each frame's noisy one.
+    let still = (parent == 0).then(|| static_pose(&p.poses)).flatten();
+    for (f, (a, b)) in p.poses.iter().zip(&c.poses).enumerate() {
+        let a = if a.is_some() {
+            still.as_ref().or(a.as_ref())
+        } else {
+            None
+        };
+        if let (Some(a), Some(b)) = (a, b) {
+            let parent_from_child: pokenet_geom::Transform<Link, Link> = a.inverse() * *b;
+            frames.push(f);
+            poses.push(parent_from_child.relabel());
+            times.push(i64::try_from(tracking.frames[f].timestamp_ns).unwrap_or(i64::MAX));
+        }
+    }
+    (frames, poses, times)
+}
+
+/// A robust mean of the poses seen: the rotation that minimises the chordal distance to the
+/// others after dropping those more than 3 median deviations away, and the median translation.
+fn static_pose(
+    poses: &[Option<pokenet_geom::Transform<pokenet_geom::frame::Camera, Link>>],
+) -> Option<pokenet_geom::Transform<pokenet_geom::frame::Camera, Link>> {
+    let seen: Vec<_> = poses.iter().flatten().collect();
+    if seen.is_empty() {
+        return None;
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let t = Vector3::new(
+        median(seen.iter().map(|p| p.translation_m().x).collect()),
+        median(seen.iter().map(|p| p.translation_m().y).collect()),
+        median(seen.iter().map(|p| p.translation_m().z).collect()),
+    );
+    // Rotation: start from the pose nearest the median translation, keep the rotations close to
+    // it, average their matrices and project back onto SO(3).
+    let start = seen
+        .iter()
+        .min_by(|a, b| {
+            (a.translation_m() - t)
+                .norm()
+                .total_cmp(&(b.translation_m() - t).norm())
+        })?
+        .rotation();
+    let angles: Vec<f64> = seen.iter().map(|p| p.rotation().angle_to(&start)).collect();
+    let mad = median(angles.clone()).max(1e-4);
+    let mut sum = nalgebra::Matrix3::zeros();
+    for (p, a) in seen.iter().zip(&angles) {
+        if *a <= 3.0 * mad {
+            sum += p.rotation().to_rotation_matrix().into_inner();
+        }
+    }
+    let r = nalgebra::Rotation3::from_matrix(&sum);
+    Some(pokenet_geom::Transform::from_parts(
+        t,
+        nalgebra::UnitQuaternion::from_rotation_matrix(&r),
+    ))
+}
+
+/// A fit of `child` on `parent`, with the frames its samples came from.
+struct Candidate {
+    parent: usize,
+    frames: Vec<usize>,
+    fit: JointFit,
+}
+
+fn fit_on(
+    tracking: &Tracking,
+    parent: usize,
+    child: usize,
+    options: &FitOptions,
+) -> Result<Option<Candidate>, AnnotateError> {
+    let centroid = marker_centroid(tracking, child);
+    let (frames, poses, times) = relative_track(tracking, parent, child);
+    if frames.len() < 10 {
+        return Ok(None);
+    }
+    let track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
+    let options = FitOptions {
+        reference_point_in_child_m: Some(centroid),
+        ..options.clone()
+    };
+    let fit = fit_joint(&track, &options)?;
+    Ok(Some(Candidate {
+        parent,
+        frames,
+        fit,
+    }))
+}
+
+/// Centroid of a link's markers, in the link frame.
+fn marker_centroid(tracking: &Tracking, link: usize) -> Point3<f64> {
+    let markers = &tracking.links[link].link_from_marker;
+    if markers.is_empty() {
+        return Point3::origin();
+    }
+    let sum: Vector3<f64> = markers.values().map(|t| t.translation_m()).sum();
+    Point3::from(sum / markers.len() as f64)
+}
+
+/// Annotates one take: tracks the links, chooses each movable link's parent (the base, or the
+/// movable link it rides on), fits its joint and writes the labels.
+pub fn annotate_take(
+    recording: &Path,
+    rig_file: Option<&Path>,
+    rig: &Rig,
+    object_file: &Path,
+    object: &ObjectDescription,
+    options: &AnnotateOptions,
+    progress: &dyn Fn(usize, usize),
+) -> Result<TakeAnnotation, AnnotateError> {
+    let take = Take::open(recording).map_err(|e| AnnotateError::Take {
+        path: recording.to_owned(),
+        reason: e.to_string(),
+    })?;
+    let tracking = track_take(&take, rig, object, &options.track, progress)?;
+    let n = tracking.frames.len();
+    let bad = |reason: String| AnnotateError::Take {
+        path: recording.to_owned(),
+        reason,
+    };
+    if n == 0 {
+        return Err(bad("no frame sets to annotate".into()));
+    }
+    let base = 0;
+    if tracking.links[base].frames_seen == 0 {
+        return Err(bad(format!(
+            "the base link {:?} is never seen (markers {}): without it no joint can be measured",
+            tracking.links[base].name,
+            object.links[base]
+                .markers
+                .iter()
+                .map(|m| m.id.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )));
+    }
+    let mut warnings = tracking.warnings.clone();
+    // Each movable link on the base first; then on another movable link when that explains its
+    // motion much better (a rack riding on a door).
+    let movable: Vec<usize> = (1..tracking.links.len()).collect();
+    let mut on_base: Vec<Option<Candidate>> = Vec::new();
+    for &child in &movable {
+        on_base.push(fit_on(&tracking, base, child, &options.fit)?);
+    }
+    let mut chosen: Vec<Option<Candidate>> = Vec::new();
+    for (k, &child) in movable.iter().enumerate() {
+        let base_fit = on_base[k].as_ref();
+        let mut best: Option<Candidate> = None;
+        for &other in &movable {
+            if other == child {
+                continue;
+            }
+            // Only links that are themselves on the base: the tree stays two levels deep.
+            let Some(c) = fit_on(&tracking, other, child, &options.fit)? else {
+                continue;
+            };
+            if c.fit.kind == JointKind::Rigid {
+                continue;
+            }
+            let better = match base_fit {
+                Some(b) if b.fit.kind != JointKind::Rigid => {
+                    c.fit.residual_rms_mm < options.reparent_residual_ratio * b.fit.residual_rms_mm
+                }
+                // On the base it looks rigid, yet it moves on another link: not a joint of ours.
+                _ => false,
+            };
+            if better
+                && best
+                    .as_ref()
+                    .is_none_or(|b| c.fit.residual_rms_mm < b.fit.residual_rms_mm)
+            {
+                best = Some(c);
+            }
+        }
+        chosen.push(best.or_else(|| on_base[k].take()));
+    }
+    // Labels.
+    let name_of = |i: usize| tracking.links[i].name.clone();
+    let mut links = Vec::new();
+    for (i, link) in tracking.links.iter().enumerate() {
+        let parent = if i == base {
+            None
+        } else {
+            chosen[i - 1]
+                .as_ref()
+                .map(|c| name_of(c.parent))
+                .or_else(|| Some(name_of(base)))
+        };
+        let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
+        rms.sort_by(f64::total_cmp);
+        let seen_fraction = link.frames_seen as f64 / n as f64;
+        if seen_fraction < options.min_seen_fraction {
+            warnings.push(format!(
+                "link {:?} is seen in only {:.0}% of the frames",
+                link.name,
+                seen_fraction * 100.0
+            ));
+        }
+        if link.flips_corrected > 0 {
+            warnings.push(format!(
+                "link {:?}: {} single-marker pose flips corrected",
+                link.name, link.flips_corrected
+            ));
+        }
+        links.push(LinkLabel {
+            name: link.name.clone(),
+            parent,
+            frames_seen: link.frames_seen,
+            seen_fraction,
+            seen_by: link
+                .seen_by
+                .iter()
+                .map(|(c, k)| (c.clone(), *k as f64 / n as f64))
+                .collect(),
+            reprojection_rms_px: rms.get(rms.len() / 2).copied(),
+        });
+    }
+    let mut joints = Vec::new();
+    let mut fits = Vec::new();
+    for (k, &child) in movable.iter().enumerate() {
+        let Some(c) = &chosen[k] else {
+            warnings.push(format!(
+                "link {:?} is seen together with its parent too rarely to fit a joint",
+                name_of(child)
+            ));
+            continue;
+        };
+        let fit = &c.fit;
+        let Some(axis) = fit.axis else {
+            warnings.push(format!(
+                "link {:?} never moved relative to {:?}: no joint labelled",
+                name_of(child),
+                name_of(c.parent)
+            ));
+            continue;
+        };
+        // Into the reference frame with the parent's pose at the first frame of the track.
+        let Some(reference_from_parent) = tracking.links[c.parent].poses[c.frames[0]] else {
+            continue;
+        };
+        let direction = reference_from_parent.transform_vector(&axis.direction.into_inner());
+        let anchor = reference_from_parent.transform_point(&axis.anchor_m);
+        let mut states = vec![None; n];
+        let mut inlier = vec![false; n];
+        for (s, &f) in c.frames.iter().enumerate() {
+            states[f] = Some(fit.states[s]);
+            inlier[f] = fit.inliers[s];
+        }
+        let time =
+            |sample: usize| tracking.frames[c.frames[sample.min(c.frames.len() - 1)]].timestamp_ns;
+        let name = format!("{}_to_{}", name_of(c.parent), name_of(child));
+        if fit.bic_margin.is_some_and(|m| m < options.weak_bic_margin) {
+            warnings.push(format!(
+                "joint {name}: weak BIC margin {:.1} to the runner-up model",
+                fit.bic_margin.unwrap_or_default()
+            ));
+        }
+        if fit.outlier_fraction > options.max_outlier_fraction {
+            warnings.push(format!(
+                "joint {name}: {:.0}% of the samples are outliers",
+                fit.outlier_fraction * 100.0
+            ));
+        }
+        joints.push(JointLabel {
+            name,
+            parent: name_of(c.parent),
+            child: name_of(child),
+            kind: fit.kind,
+            axis: [direction.x, direction.y, direction.z],
+            anchor_m: [anchor.x, anchor.y, anchor.z],
+            axis_sigma_deg: axis.axis_sigma_deg,
+            anchor_sigma_mm: axis.anchor_sigma_mm,
+            state_unit: if fit.kind == JointKind::Revolute {
+                "rad".into()
+            } else {
+                "m".into()
+            },
+            states,
+            inlier,
+            state_sigma: fit.state_sigma,
+            observed_range: fit.observed_range,
+            residual_rms_mm: fit.residual_rms_mm,
+            residual_rms_deg: fit.residual_rms_deg,
+            outlier_fraction: fit.outlier_fraction,
+            bic_margin: fit.bic_margin,
+            operations: fit
+                .operations
+                .iter()
+                .map(|o| OperationLabel {
+                    onset_ns: time(o.onset_sample),
+                    end_ns: o.end_sample.map(time),
+                    from_state: o.from_state,
+                    to_state: o.to_state,
+                })
+                .collect(),
+        });
+        fits.push(fit.clone());
+    }
+    let mut order: Vec<(u64, String)> = joints
+        .iter()
+        .map(|j| {
+            (
+                j.operations.first().map_or(u64::MAX, |o| o.onset_ns),
+                j.name.clone(),
+            )
+        })
+        .collect();
+    order.sort();
+    for (t, name) in &order {
+        if *t == u64::MAX {
+            warnings.push(format!(
+                "joint {name} has no clear motion onset; it is ordered last"
+            ));
+        }
+    }
+    let session = take.session();
+    let mut inputs = vec![InputFile {
+        role: "recording".into(),
+        path: recording.display().to_string(),
+        sha256: sha256_file(recording)?,
+    }];
+    if let Some(rig_file) = rig_file {
+        inputs.push(InputFile {
+            role: "rig".into(),
+            path: rig_file.display().to_string(),
+            sha256: sha256_file(rig_file)?,
+        });
+    }
+    inputs.push(InputFile {
+        role: "object".into(),
+        path: object_file.display().to_string(),
+        sha256: sha256_file(object_file)?,
+    });
+    let labels = Labels {
+        schema: LABELS_SCHEMA.into(),
+        schema_version: LABELS_VERSION,
+        software: format!("pokenet {}", env!("CARGO_PKG_VERSION")),
+        inputs,
+        take: TakeInfo {
+            object_id: session.object_id.clone(),
+            category: session.category.clone(),
+            instance: session.instance.clone(),
+            take: session.take,
+            rig_id: rig.id.clone(),
+        },
+        frame: tracking.reference.clone(),
+        timestamps_ns: tracking.frames.iter().map(|f| f.timestamp_ns).collect(),
+        links,
+        joints,
+        order: order.into_iter().map(|(_, n)| n).collect(),
+        qa: Qa {
+            warnings,
+            flips_corrected: tracking.links.iter().map(|l| l.flips_corrected).sum(),
+            markers_rejected: tracking.links.iter().map(|l| l.markers_rejected).sum(),
+        },
+    };
+    Ok(TakeAnnotation {
+        labels,
+        tracking,
+        fits,
+    })
+}

@@ -1,0 +1,1803 @@
+//! Marker tracking: from a take's colour frames to one pose per link and frame set.
+//!
+//! [`track_take`] reads the take's synchronised frame sets and returns a [`Tracking`]: for every
+//! link of the [`ObjectDescription`] its pose in the reference camera's frame at every frame set
+//! (or `None` where the link is unseen), the reprojection RMS of that pose, the estimated
+//! marker constellation and visibility counts. [`check_recording`] only detects markers and
+//! compares what it saw with the description (unknown ids, ids never seen).
+//!
+//! # Method
+//! 1. **Detection** per frame set and colour camera (in parallel, frame sets pulled from the
+//!    reader as workers free up): `OpenCV`'s `ArUco` detector with sub-pixel corner refinement
+//!    (`CORNER_REFINE_SUBPIX`, a 7×7 window so small markers' corners are not pulled inwards).
+//!    Markers whose shortest side is under [`TrackOptions::min_marker_px`] are dropped.
+//! 2. **Planar solutions**: per detected marker both poses of `solvePnPGeneric` with
+//!    `SOLVEPNP_IPPE_SQUARE` (through the camera's lens model), with their reprojection errors.
+//! 3. **Constellation** per link: for every pair of markers seen in the same image, the relative
+//!    pose of every combination of their planar solutions; the true one is the one that stays
+//!    the same from frame to frame, found by consensus (the hypothesis most co-observations
+//!    agree with within 5° and 3 cm), then averaged over its inliers. Markers are chained to the
+//!    anchor along the best-supported pairs (a maximum spanning tree).
+//! 4. **Link pose** per frame set: candidates from every planar solution of every marker (both
+//!    cameras), the previous frame set's pose and the previous pass's pose, scored by the
+//!    truncated reprojection of *all* the link's corners in *all* cameras, which settles most
+//!    planar flips (the wrong solution puts the other markers or the other camera's view off).
+//!    The best distinct candidates are refined by Levenberg–Marquardt over the 6-dof pose
+//!    (analytic Jacobian through the Brown–Conrady model), dropping the worst marker view while
+//!    its RMS exceeds [`TrackOptions::max_reprojection_px`] and refitting. Where two candidates
+//!    explain the corners equally well (one small marker in one camera), the one nearest the
+//!    previous frame set's pose wins.
+//! 5. **Time**: the cameras are not synchronised (a frame of camera 1 may be ~16 ms from the
+//!    reference frame). Each view is compared with the link pose predicted at that view's own
+//!    timestamp, `rig_from_link(t_ref + τ) = rig_from_link(t_ref) · exp(τ·ξ)`, with the link's
+//!    body velocity `ξ` taken from the neighbouring frame sets' poses.
+//! 6. **Refinement**, twice: velocities from the last pass, every non-anchor marker's
+//!    `link_from_marker` refitted by Levenberg–Marquardt over all its views with the link poses
+//!    fixed (block-coordinate bundle adjustment), then the link poses again.
+//!
+//! No pose is invented: a link without an accepted view in a frame set is `None` there.
+//!
+//! # Conventions
+//! - **Link frame** = the frame of the link's **anchor marker**: the first marker listed for
+//!   the link in the description that is seen and tied (by co-visibility, directly or through
+//!   other markers) to the largest group of the link's markers. Markers never tied to it are
+//!   left out of [`LinkTracking::link_from_marker`] and reported in [`Tracking::warnings`].
+//! - **Poses** are `reference_from_link` ([`Transform`]`<`[`Camera`]`, `[`Link`]`>`): the
+//!   reference camera's optical frame (`OpenCV`: x right, y down, z forward), by default the
+//!   rig's first depth stream, through the rig: `reference_from_rig · rig_from_link`.
+//! - **Marker frame and corner order** are `OpenCV`'s `ArUco` ones (centre origin, x right,
+//!   y up, z out of the face; top-left, top-right, bottom-right, bottom-left).
+//! - **Units**: metres, pixels (`_px`, pixel centres at integers), nanoseconds (`_ns`).
+//! - **Frames** ([`Tracking::frames`]) are the frame sets the reader yielded, in order; a frame
+//!   set's time is its reference frame's timestamp.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::mpsc;
+
+use nalgebra::{
+    Isometry3, Matrix2x3, Matrix3, Matrix6, Point2, Point3, Translation3, UnitQuaternion, Vector3,
+    Vector6,
+};
+use opencv::core::{Mat, Point2d, Point2f, Point3d, Ptr, Vector};
+use opencv::prelude::*;
+use pokenet_capture::{
+    ArucoDictionary, CaptureError, FrameImage, META_CALIBRATED, NOMINAL_RIG_ID, ObjectDescription,
+    SyncOptions, Take, rgb_to_luma,
+};
+use pokenet_geom::frame::{Camera, Link, Marker};
+use pokenet_geom::{CameraIntrinsics, Rig, StreamKind, Transform};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::AnnotateError;
+
+/// Settings of [`track_take`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackOptions {
+    /// Markers whose shortest projected side is shorter than this are ignored (their corners
+    /// and ids are unreliable), pixels.
+    pub min_marker_px: f64,
+    /// A marker view whose corners' RMS reprojection error exceeds this after the link's pose
+    /// fit is dropped as inconsistent, pixels.
+    pub max_reprojection_px: f64,
+    /// The stream whose frame the poses are in and whose frames drive the frame sets
+    /// (default: the rig's first depth stream, else its first colour stream).
+    pub reference: Option<String>,
+}
+
+impl Default for TrackOptions {
+    fn default() -> Self {
+        Self {
+            min_marker_px: 12.0,
+            max_reprojection_px: 2.0,
+            reference: None,
+        }
+    }
+}
+
+/// The result of [`track_take`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Tracking {
+    /// The reference stream: the poses are in its camera frame.
+    pub reference: String,
+    /// The frame sets, in order; every per-frame vector below has one entry per frame set.
+    pub frames: Vec<TrackedFrame>,
+    /// The links, in the description's order (base first).
+    pub links: Vec<LinkTracking>,
+    /// Per colour camera, the estimated inset of detected marker edges, pixels (positive: the
+    /// detector sees squares smaller than they are); corners were moved out by it. Estimated
+    /// from the views of links seen by two cameras at once; 0 where there are none.
+    pub corner_inset_px: BTreeMap<String, f64>,
+    /// What the caller should know (markers left out, unknown ids, a link never seen, a
+    /// truncated take).
+    pub warnings: Vec<String>,
+}
+
+/// One frame set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrackedFrame {
+    /// The frame set's index in the take's synchronisation plan.
+    pub index: usize,
+    /// Timestamp of its reference frame, ns.
+    pub timestamp_ns: u64,
+}
+
+/// The track of one link.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LinkTracking {
+    /// The link's name in the description.
+    pub name: String,
+    /// `reference_from_link` per frame set; `None` where the link is unseen (never invented).
+    pub poses: Vec<Option<Transform<Camera, Link>>>,
+    /// RMS reprojection error of every corner used for that frame set's pose, pixels.
+    pub rms_px: Vec<Option<f64>>,
+    /// The estimated constellation: each placed marker's pose in the link (anchor-marker)
+    /// frame; the anchor's is the identity.
+    pub link_from_marker: BTreeMap<u32, Transform<Link, Marker>>,
+    /// Colour camera → frame sets in which it saw at least one marker of this link.
+    pub seen_by: BTreeMap<String, usize>,
+    /// Frame sets with a pose.
+    pub frames_seen: usize,
+    /// Marker views whose lower-error planar (IPPE) solution was wrong and was replaced by the
+    /// other one (the fused pose agrees with the other solution).
+    pub flips_corrected: usize,
+    /// Marker views dropped as inconsistent with the fused pose (over
+    /// [`TrackOptions::max_reprojection_px`]).
+    pub markers_rejected: usize,
+}
+
+/// What [`check_recording`] found.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RecordingCheck {
+    /// Ids detected that the description does not list → frame sets in which they were seen.
+    pub unknown_ids: BTreeMap<u32, usize>,
+    /// Ids the description lists that no frame shows, in the description's order.
+    pub never_seen: Vec<u32>,
+    /// Link → frame sets in which at least one of its markers was detected.
+    pub per_link_frames: BTreeMap<String, usize>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Detection
+// ---------------------------------------------------------------------------------------------
+
+/// One detected marker.
+#[derive(Debug, Clone, Copy)]
+struct Detected {
+    id: u32,
+    corners_px: [Point2<f64>; 4],
+}
+
+/// What one colour camera showed in one frame set.
+#[derive(Debug, Clone)]
+struct CameraView {
+    timestamp_ns: u64,
+    markers: Vec<Detected>,
+}
+
+/// The detections of one frame set, per colour stream (in the order of the stream list given).
+#[derive(Debug, Clone)]
+struct SetDetections {
+    index: usize,
+    timestamp_ns: u64,
+    cameras: Vec<Option<CameraView>>,
+}
+
+fn cv(action: &'static str) -> impl Fn(opencv::Error) -> AnnotateError {
+    move |source| AnnotateError::OpenCv { action, source }
+}
+
+/// `OpenCV`'s detector for one dictionary (one per worker thread).
+struct MarkerDetector {
+    dictionary: Ptr<opencv::aruco::Dictionary>,
+    params: Ptr<opencv::aruco::DetectorParameters>,
+}
+
+impl MarkerDetector {
+    fn new(dictionary: ArucoDictionary) -> Result<Self, AnnotateError> {
+        let dictionary = opencv::aruco::get_predefined_dictionary_i32(dictionary.opencv_id)
+            .map_err(cv("loading the marker dictionary"))?;
+        let mut params = opencv::aruco::DetectorParameters::create()
+            .map_err(cv("creating the marker detector"))?;
+        params.set_corner_refinement_method(opencv::aruco::CORNER_REFINE_SUBPIX);
+        // A 7×7 window: OpenCV's default (half-size 5) reaches past the black border of markers
+        // smaller than ~36 px and biases their corners inwards.
+        params.set_corner_refinement_win_size(3);
+        Ok(Self { dictionary, params })
+    }
+
+    fn detect(&self, image: &FrameImage) -> Result<Vec<Detected>, AnnotateError> {
+        let (width, height) = image.size();
+        let luma;
+        let grey: &[u8] = match image {
+            FrameImage::Mono8 { data, .. } => data,
+            FrameImage::Rgb8 { data, .. } => {
+                luma = rgb_to_luma(data);
+                &luma
+            }
+            FrameImage::Depth16 { .. } => return Ok(Vec::new()),
+        };
+        let (Ok(rows), Ok(cols)) = (i32::try_from(height), i32::try_from(width)) else {
+            return Ok(Vec::new());
+        };
+        if grey.len() != width as usize * height as usize || grey.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mat =
+            Mat::new_rows_cols_with_data(rows, cols, grey).map_err(cv("wrapping an image"))?;
+        let mut corners: Vector<Vector<Point2f>> = Vector::new();
+        let mut ids: Vector<i32> = Vector::new();
+        let mut rejected: Vector<Vector<Point2f>> = Vector::new();
+        opencv::aruco::detect_markers(
+            &mat,
+            &self.dictionary,
+            &mut corners,
+            &mut ids,
+            &self.params,
+            &mut rejected,
+        )
+        .map_err(cv("detecting markers"))?;
+        let mut out = Vec::with_capacity(ids.len());
+        for (id, c) in ids.iter().zip(corners.iter()) {
+            let (Ok(id), 4) = (u32::try_from(id), c.len()) else {
+                continue;
+            };
+            let mut corners_px = [Point2::origin(); 4];
+            for (k, p) in c.iter().enumerate() {
+                corners_px[k] = Point2::new(f64::from(p.x), f64::from(p.y));
+            }
+            out.push(Detected { id, corners_px });
+        }
+        Ok(out)
+    }
+}
+
+/// Detects markers in every frame set of `take` (colour streams `streams`), in parallel;
+/// calls `progress` on the caller's thread. Returns the sets in order and a warning when the
+/// take ends early.
+fn detect_take(
+    take: &Take,
+    reference: Option<&str>,
+    streams: &[String],
+    dictionary: ArucoDictionary,
+    progress: &dyn Fn(usize, usize),
+) -> Result<(Vec<SetDetections>, Option<String>), AnnotateError> {
+    let sets = take.frame_sets(&SyncOptions {
+        reference: reference.map(str::to_owned),
+        ..SyncOptions::default()
+    })?;
+    let total = sets.plan().sets.len();
+    // Fail here, not in every worker, when the detector cannot be made.
+    MarkerDetector::new(dictionary)?;
+    progress(0, total);
+    let (tx, rx) = mpsc::channel::<Result<SetDetections, AnnotateError>>();
+    let mut results = Vec::with_capacity(total);
+    let mut first_error = None;
+    let mut truncated = None;
+    std::thread::scope(|scope| {
+        scope.spawn(move || {
+            sets.par_bridge()
+                .map_init(
+                    || MarkerDetector::new(dictionary),
+                    |detector, set| -> Result<SetDetections, AnnotateError> {
+                        let set = set?;
+                        let detector = detector.as_ref().map_err(|e| AnnotateError::OpenCv {
+                            action: "creating the marker detector",
+                            source: opencv::Error::new(opencv::core::StsError, e.to_string()),
+                        })?;
+                        let mut cameras = Vec::with_capacity(streams.len());
+                        for name in streams {
+                            cameras.push(match set.frames.get(name) {
+                                Some(frame) if frame.kind == StreamKind::Color => {
+                                    Some(CameraView {
+                                        timestamp_ns: frame.timestamp_ns,
+                                        markers: detector.detect(&frame.image)?,
+                                    })
+                                }
+                                _ => None,
+                            });
+                        }
+                        Ok(SetDetections {
+                            index: set.index,
+                            timestamp_ns: set.reference_timestamp_ns,
+                            cameras,
+                        })
+                    },
+                )
+                .for_each_with(tx, |tx, r| {
+                    // The receiver lives until every sender is gone.
+                    let _ = tx.send(r);
+                });
+        });
+        for r in rx {
+            match r {
+                Ok(set) => {
+                    results.push(set);
+                    progress(results.len(), total);
+                }
+                Err(AnnotateError::Capture(CaptureError::Truncated {
+                    readable_frames, ..
+                })) => {
+                    truncated = Some(format!(
+                        "the take is truncated: tracked the frame sets of its {readable_frames} \
+                         readable frames"
+                    ));
+                }
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+    });
+    if let Some(e) = first_error {
+        return Err(e);
+    }
+    results.sort_by_key(|s| s.index);
+    Ok((results, truncated))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Geometry: projection, planar solutions, pose refinement
+// ---------------------------------------------------------------------------------------------
+
+/// Corners of a marker of side `side_m` in its frame, in detection order.
+fn marker_corners_m(side_m: f64) -> [Point3<f64>; 4] {
+    let h = side_m / 2.0;
+    [
+        Point3::new(-h, h, 0.0),
+        Point3::new(h, h, 0.0),
+        Point3::new(h, -h, 0.0),
+        Point3::new(-h, -h, 0.0),
+    ]
+}
+
+/// Pixel of a camera-frame point and its 2×3 Jacobian; `None` at or behind the camera plane.
+fn project_with_jacobian(
+    k: &CameraIntrinsics,
+    p: &Point3<f64>,
+) -> Option<(Point2<f64>, Matrix2x3<f64>)> {
+    if p.z <= 1e-6 {
+        return None;
+    }
+    let iz = 1.0 / p.z;
+    let n = nalgebra::Vector2::new(p.x * iz, p.y * iz);
+    let dn_dp = Matrix2x3::new(iz, 0.0, -n.x * iz, 0.0, iz, -n.y * iz);
+    let d = k.distortion.distort(n);
+    let jd = k.distortion.jacobian(n);
+    let jd = nalgebra::Matrix2::new(
+        k.fx * jd[(0, 0)],
+        k.fx * jd[(0, 1)],
+        k.fy * jd[(1, 0)],
+        k.fy * jd[(1, 1)],
+    );
+    Some((
+        Point2::new(k.fx * d.x + k.cx, k.fy * d.y + k.cy),
+        jd * dn_dp,
+    ))
+}
+
+/// The rigid motion `exp(δ)` of a 6-vector `(ω, v)`: rotation by the Rodrigues vector `ω`,
+/// then translation `v` (first-order, which is all the solver and the motion model need).
+fn small_motion(delta: &Vector6<f64>) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(delta[3], delta[4], delta[5]),
+        UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
+    )
+}
+
+/// One marker view as a term of a pose fit: the corners `points_m` (marker frame) map to
+/// pixels through `left · X · right`, with `X` the unknown.
+#[derive(Debug, Clone, Copy)]
+struct Term {
+    intrinsics: CameraIntrinsics,
+    left: Isometry3<f64>,
+    right: Isometry3<f64>,
+    points_m: [Point3<f64>; 4],
+    pixels_px: [Point2<f64>; 4],
+}
+
+/// Penalty per corner that falls behind a camera, px².
+const BEHIND_PX2: f64 = 1e8;
+
+impl Term {
+    /// Sum of squared corner residuals, px².
+    fn cost(&self, x: &Isometry3<f64>) -> f64 {
+        let chain = self.left * x * self.right;
+        self.points_m
+            .iter()
+            .zip(&self.pixels_px)
+            .map(|(p, px)| match self.intrinsics.project(&(chain * p)) {
+                Some(q) => (q - px).norm_squared(),
+                None => BEHIND_PX2,
+            })
+            .sum()
+    }
+
+    /// RMS corner residual, px.
+    fn rms_px(&self, x: &Isometry3<f64>) -> f64 {
+        (self.cost(x) / 4.0).sqrt()
+    }
+
+    /// Cost with every corner's squared residual truncated at `cap_px2`.
+    fn truncated_cost(&self, x: &Isometry3<f64>, cap_px2: f64) -> f64 {
+        let chain = self.left * x * self.right;
+        self.points_m
+            .iter()
+            .zip(&self.pixels_px)
+            .map(|(p, px)| match self.intrinsics.project(&(chain * p)) {
+                Some(q) => (q - px).norm_squared().min(cap_px2),
+                None => cap_px2,
+            })
+            .sum()
+    }
+
+    /// Adds this term's normal equations for the right perturbation `X·exp(δ)`.
+    fn accumulate(&self, x: &Isometry3<f64>, jtj: &mut Matrix6<f64>, jtr: &mut Vector6<f64>) {
+        let left_x = self.left * x;
+        let r_lx: Matrix3<f64> = left_x.rotation.to_rotation_matrix().into_inner();
+        for (p, px) in self.points_m.iter().zip(&self.pixels_px) {
+            let q = self.right * p;
+            let p_cam = left_x * q;
+            let Some((proj, jp)) = project_with_jacobian(&self.intrinsics, &p_cam) else {
+                continue;
+            };
+            let r = proj - px;
+            // d p_cam / d ω = −R·[q]×, d p_cam / d v = R.
+            let dp_dw = -r_lx * q.coords.cross_matrix();
+            let mut j = nalgebra::Matrix2x6::zeros();
+            j.fixed_view_mut::<2, 3>(0, 0).copy_from(&(jp * dp_dw));
+            j.fixed_view_mut::<2, 3>(0, 3).copy_from(&(jp * r_lx));
+            *jtj += j.transpose() * j;
+            *jtr += j.transpose() * r;
+        }
+    }
+}
+
+/// Levenberg–Marquardt over `X` for the active terms.
+fn refine(x0: &Isometry3<f64>, terms: &[Term], active: &[bool]) -> Isometry3<f64> {
+    let total = |x: &Isometry3<f64>| -> f64 {
+        terms
+            .iter()
+            .zip(active)
+            .filter(|(_, a)| **a)
+            .map(|(t, _)| t.cost(x))
+            .sum()
+    };
+    let mut x = *x0;
+    let mut cost = total(&x);
+    let mut lambda = 1e-4;
+    for _ in 0..40 {
+        let mut jtj = Matrix6::zeros();
+        let mut jtr = Vector6::zeros();
+        for (t, _) in terms.iter().zip(active).filter(|(_, a)| **a) {
+            t.accumulate(&x, &mut jtj, &mut jtr);
+        }
+        let mut improved = false;
+        let mut step_norm = 0.0;
+        for _ in 0..8 {
+            let mut a = jtj;
+            for i in 0..6 {
+                a[(i, i)] += lambda * jtj[(i, i)].max(1e-9);
+            }
+            let Some(delta) = a.cholesky().map(|c| c.solve(&(-jtr))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let candidate = x * small_motion(&delta);
+            let c = total(&candidate);
+            if c < cost {
+                x = candidate;
+                step_norm = delta.norm();
+                let gain = cost - c;
+                cost = c;
+                lambda = (lambda * 0.3).max(1e-9);
+                improved = gain > 1e-12 * cost.max(1e-12);
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved || step_norm < 1e-12 {
+            break;
+        }
+    }
+    x
+}
+
+/// A robust pose fit: the pose, which terms it kept, and the RMS over their corners.
+#[derive(Debug, Clone)]
+struct Fit {
+    x: Isometry3<f64>,
+    kept: Vec<bool>,
+    rms_px: f64,
+    rejected: usize,
+}
+
+/// Refines from `x0`, then drops the worst term while its RMS exceeds `max_px` and refits.
+/// `None` when no term is left within `max_px`.
+fn robust_fit(x0: &Isometry3<f64>, terms: &[Term], max_px: f64) -> Option<Fit> {
+    let mut active = vec![true; terms.len()];
+    let mut x = *x0;
+    let mut rejected = 0;
+    loop {
+        x = refine(&x, terms, &active);
+        let worst = terms
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| active[*i])
+            .map(|(i, t)| (i, t.rms_px(&x)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))?;
+        if worst.1 <= max_px {
+            break;
+        }
+        active[worst.0] = false;
+        rejected += 1;
+        if !active.iter().any(|a| *a) {
+            return None;
+        }
+    }
+    let (sum, n) = terms
+        .iter()
+        .zip(&active)
+        .filter(|(_, a)| **a)
+        .fold((0.0, 0usize), |(s, n), (t, _)| (s + t.cost(&x), n + 4));
+    let rms_px = (sum / n.max(1) as f64).sqrt();
+    rms_px.is_finite().then_some(Fit {
+        x,
+        kept: active,
+        rms_px,
+        rejected,
+    })
+}
+
+/// Both planar solutions of one marker view, `camera_from_marker` with their reprojection
+/// RMS, lower error first.
+fn planar_solutions(
+    k_mat: &Mat,
+    dist: &Mat,
+    side_m: f64,
+    corners_px: &[Point2<f64>; 4],
+) -> Result<Vec<(Isometry3<f64>, f64)>, AnnotateError> {
+    let object: Vector<Point3d> = marker_corners_m(side_m)
+        .iter()
+        .map(|p| Point3d::new(p.x, p.y, p.z))
+        .collect();
+    let image: Vector<Point2d> = corners_px.iter().map(|p| Point2d::new(p.x, p.y)).collect();
+    let mut rvecs: Vector<Mat> = Vector::new();
+    let mut tvecs: Vector<Mat> = Vector::new();
+    let mut errors = Mat::default();
+    let n = opencv::calib3d::solve_pnp_generic(
+        &object,
+        &image,
+        k_mat,
+        dist,
+        &mut rvecs,
+        &mut tvecs,
+        false,
+        opencv::calib3d::SolvePnPMethod::SOLVEPNP_IPPE_SQUARE,
+        &Mat::default(),
+        &Mat::default(),
+        &mut errors,
+    )
+    .map_err(cv(
+        "solving a marker's planar pose (solvePnPGeneric, IPPE square)",
+    ))?;
+    let errors = mat_f64(&errors)?;
+    let mut out = Vec::new();
+    for i in 0..usize::try_from(n).unwrap_or(0).min(rvecs.len()) {
+        let r = mat_f64(&rvecs.get(i).map_err(cv("reading a planar solution"))?)?;
+        let t = mat_f64(&tvecs.get(i).map_err(cv("reading a planar solution"))?)?;
+        if r.len() < 3 || t.len() < 3 {
+            continue;
+        }
+        let pose = Isometry3::from_parts(
+            Translation3::new(t[0], t[1], t[2]),
+            UnitQuaternion::from_scaled_axis(Vector3::new(r[0], r[1], r[2])),
+        );
+        let err = errors.get(i).copied().unwrap_or(f64::INFINITY);
+        if pose.translation.vector.iter().all(|v| v.is_finite()) && t[2] > 0.0 {
+            out.push((pose, err));
+        }
+    }
+    out.sort_by(|a, b| a.1.total_cmp(&b.1));
+    Ok(out)
+}
+
+/// The values of a small matrix as `f64`, row-major.
+fn mat_f64(m: &Mat) -> Result<Vec<f64>, AnnotateError> {
+    if m.empty() {
+        return Ok(Vec::new());
+    }
+    let mut d = Mat::default();
+    m.convert_to(&mut d, opencv::core::CV_64F, 1.0, 0.0)
+        .map_err(cv("converting a matrix"))?;
+    let d = if d.is_continuous() {
+        d
+    } else {
+        d.try_clone().map_err(cv("copying a matrix"))?
+    };
+    Ok(d.data_typed::<f64>()
+        .map_err(cv("reading a matrix"))?
+        .to_vec())
+}
+
+fn cv_camera(k: &CameraIntrinsics) -> Result<(Mat, Mat), AnnotateError> {
+    let km = Mat::from_slice_2d(&[[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
+        .map_err(cv("making a camera matrix"))?;
+    let d = Mat::from_slice(&k.distortion.to_array())
+        .map_err(cv("making distortion coefficients"))?
+        .try_clone()
+        .map_err(cv("making distortion coefficients"))?;
+    Ok((km, d))
+}
+
+/// Rotation angle (rad) and translation distance (m) between two isometries.
+fn pose_distance(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    (
+        a.rotation.angle_to(&b.rotation),
+        (a.translation.vector - b.translation.vector).norm(),
+    )
+}
+
+/// The mean of isometries: normalised sum of sign-aligned quaternions, mean translation.
+fn mean_pose(poses: &[Isometry3<f64>]) -> Option<Isometry3<f64>> {
+    let first = poses.first()?;
+    let mut q = nalgebra::Vector4::zeros();
+    let mut t = Vector3::zeros();
+    for p in poses {
+        let c = p.rotation.coords;
+        q += if c.dot(&first.rotation.coords) < 0.0 {
+            -c
+        } else {
+            c
+        };
+        t += p.translation.vector;
+    }
+    let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q));
+    Some(Isometry3::from_parts(
+        Translation3::from(t / poses.len() as f64),
+        rotation,
+    ))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tracking of one link
+// ---------------------------------------------------------------------------------------------
+
+/// A colour camera of the rig.
+#[derive(Debug, Clone)]
+struct ColourCamera {
+    name: String,
+    intrinsics: CameraIntrinsics,
+    camera_from_rig: Isometry3<f64>,
+}
+
+/// One marker view with its planar solutions.
+#[derive(Debug, Clone)]
+struct Observation {
+    camera: usize,
+    marker: u32,
+    /// This view's time minus the frame set's reference time, seconds.
+    offset_s: f64,
+    corners_px: [Point2<f64>; 4],
+    /// `camera_from_marker`, lower reprojection error first.
+    solutions: Vec<(Isometry3<f64>, f64)>,
+}
+
+/// The link's body velocity `(ω, v)` per second in the link frame:
+/// `rig_from_link(t + τ) ≈ rig_from_link(t) · exp(τ·ξ)`.
+type Velocity = Vector6<f64>;
+
+struct LinkInput<'a> {
+    name: &'a str,
+    /// Marker id → side, in the description's order.
+    markers: Vec<(u32, f64)>,
+    /// Per frame set, its views of this link's markers.
+    frames: Vec<Vec<Observation>>,
+    /// Frame set times, seconds from the first.
+    times_s: Vec<f64>,
+    cameras: &'a [ColourCamera],
+    max_px: f64,
+}
+
+struct LinkResult {
+    rig_from_link: Vec<Option<Isometry3<f64>>>,
+    rms_px: Vec<Option<f64>>,
+    link_from_marker: BTreeMap<u32, Isometry3<f64>>,
+    flips_corrected: usize,
+    markers_rejected: usize,
+    inset: Vec<InsetStats>,
+    warnings: Vec<String>,
+}
+
+/// Consensus of candidate relative poses: per co-observation a few candidates, one of which is
+/// the constant truth. Returns the inlier mean and the number of co-observations that agree.
+fn consensus(samples: &[Vec<Isometry3<f64>>]) -> Option<(Isometry3<f64>, usize)> {
+    const MAX_ANGLE_RAD: f64 = 5.0 * std::f64::consts::PI / 180.0;
+    const MAX_DIST_M: f64 = 0.03;
+    let close = |a: &Isometry3<f64>, b: &Isometry3<f64>, scale: f64| {
+        let (angle, dist) = pose_distance(a, b);
+        angle < MAX_ANGLE_RAD * scale && dist < MAX_DIST_M * scale
+    };
+    let inliers = |h: &Isometry3<f64>, scale: f64| -> Vec<Isometry3<f64>> {
+        samples
+            .iter()
+            .filter_map(|cands| {
+                cands
+                    .iter()
+                    .filter(|c| close(c, h, scale))
+                    .min_by(|a, b| {
+                        let da = pose_distance(a, h);
+                        let db = pose_distance(b, h);
+                        (da.0 + da.1).total_cmp(&(db.0 + db.1))
+                    })
+                    .copied()
+            })
+            .collect()
+    };
+    let step = (samples.len() / 60).max(1);
+    let mut best: Option<(Isometry3<f64>, usize)> = None;
+    for cands in samples.iter().step_by(step) {
+        for h in cands {
+            let support = samples
+                .iter()
+                .filter(|c| c.iter().any(|x| close(x, h, 1.0)))
+                .count();
+            if best.is_none_or(|(_, s)| support > s) {
+                best = Some((*h, support));
+            }
+        }
+    }
+    let (mut h, _) = best?;
+    for scale in [1.0, 0.5] {
+        let set = inliers(&h, scale);
+        if set.is_empty() {
+            break;
+        }
+        h = mean_pose(&set)?;
+    }
+    let support = inliers(&h, 0.5).len();
+    Some((h, support))
+}
+
+/// The initial constellation: `anchor_from_marker` for the markers tied to the anchor.
+fn initial_constellation(
+    input: &LinkInput<'_>,
+) -> (BTreeMap<u32, Isometry3<f64>>, Option<u32>, Vec<String>) {
+    let mut warnings = Vec::new();
+    let mut views: BTreeMap<u32, usize> = BTreeMap::new();
+    // (a, b) with a < b → per co-observation the candidate a_from_b.
+    let mut pairs: BTreeMap<(u32, u32), Vec<Vec<Isometry3<f64>>>> = BTreeMap::new();
+    for obs in &input.frames {
+        for o in obs {
+            *views.entry(o.marker).or_default() += 1;
+        }
+        for (i, a) in obs.iter().enumerate() {
+            for b in &obs[i + 1..] {
+                if a.camera != b.camera || a.marker == b.marker {
+                    continue;
+                }
+                let (a, b) = if a.marker < b.marker { (a, b) } else { (b, a) };
+                let mut cands = Vec::with_capacity(4);
+                for (ca, _) in &a.solutions {
+                    for (cb, _) in &b.solutions {
+                        cands.push(ca.inverse() * cb);
+                    }
+                }
+                pairs.entry((a.marker, b.marker)).or_default().push(cands);
+            }
+        }
+    }
+    let mut edges: BTreeMap<(u32, u32), (Isometry3<f64>, usize)> = BTreeMap::new();
+    for (key, samples) in &pairs {
+        if let Some((a_from_b, support)) = consensus(samples)
+            && support >= 3
+            && support * 10 >= samples.len() * 3
+        {
+            edges.insert(*key, (a_from_b, support));
+        }
+    }
+    // Connected groups of seen markers; keep the one with the most views.
+    let seen: Vec<u32> = input
+        .markers
+        .iter()
+        .map(|m| m.0)
+        .filter(|id| views.contains_key(id))
+        .collect();
+    let mut group_of: BTreeMap<u32, usize> = BTreeMap::new();
+    let mut groups: Vec<Vec<u32>> = Vec::new();
+    for &id in &seen {
+        if group_of.contains_key(&id) {
+            continue;
+        }
+        let g = groups.len();
+        let mut stack = vec![id];
+        let mut members = Vec::new();
+        group_of.insert(id, g);
+        while let Some(m) = stack.pop() {
+            members.push(m);
+            for &(a, b) in edges.keys() {
+                let other = if a == m {
+                    b
+                } else if b == m {
+                    a
+                } else {
+                    continue;
+                };
+                if let std::collections::btree_map::Entry::Vacant(e) = group_of.entry(other) {
+                    e.insert(g);
+                    stack.push(other);
+                }
+            }
+        }
+        groups.push(members);
+    }
+    let Some(best) = groups
+        .iter()
+        .enumerate()
+        .max_by_key(|(g, members)| {
+            (
+                members.iter().map(|m| views[m]).sum::<usize>(),
+                std::cmp::Reverse(*g),
+            )
+        })
+        .map(|(g, _)| g)
+    else {
+        return (BTreeMap::new(), None, warnings);
+    };
+    // The anchor: the first listed marker of that group.
+    let Some(anchor) = seen.iter().copied().find(|id| group_of[id] == best) else {
+        return (BTreeMap::new(), None, warnings);
+    };
+    // Maximum spanning tree from the anchor (Prim).
+    let mut placed: BTreeMap<u32, Isometry3<f64>> = BTreeMap::new();
+    placed.insert(anchor, Isometry3::identity());
+    loop {
+        let mut next: Option<(u32, Isometry3<f64>, usize)> = None;
+        for (&(a, b), (a_from_b, support)) in &edges {
+            let (from, to, from_to) = match (placed.get(&a), placed.get(&b)) {
+                (Some(anchor_from_a), None) => (a, b, anchor_from_a * a_from_b),
+                (None, Some(anchor_from_b)) => (b, a, anchor_from_b * a_from_b.inverse()),
+                _ => continue,
+            };
+            let _ = from;
+            if next.is_none_or(|(_, _, s)| *support > s) {
+                next = Some((to, from_to, *support));
+            }
+        }
+        let Some((id, anchor_from_id, _)) = next else {
+            break;
+        };
+        placed.insert(id, anchor_from_id);
+    }
+    for &id in &seen {
+        if !placed.contains_key(&id) {
+            warnings.push(format!(
+                "link {:?}: marker {id} ({} views) is never seen together with marker {anchor}'s \
+                 group, so its place on the link is unknown; its views are unused",
+                input.name, views[&id]
+            ));
+        }
+    }
+    (placed, Some(anchor), warnings)
+}
+
+/// The terms of one frame set's views of placed markers, each view predicted at its own time.
+fn frame_terms(
+    input: &LinkInput<'_>,
+    observations: &[Observation],
+    constellation: &BTreeMap<u32, Isometry3<f64>>,
+    velocity: &Velocity,
+) -> (Vec<Term>, Vec<usize>) {
+    let mut terms = Vec::new();
+    let mut index = Vec::new();
+    for (i, o) in observations.iter().enumerate() {
+        let Some(link_from_marker) = constellation.get(&o.marker) else {
+            continue;
+        };
+        let Some(&(_, side_m)) = input.markers.iter().find(|m| m.0 == o.marker) else {
+            continue;
+        };
+        let cam = &input.cameras[o.camera];
+        terms.push(Term {
+            intrinsics: cam.intrinsics,
+            left: cam.camera_from_rig,
+            right: small_motion(&(velocity * o.offset_s)) * link_from_marker,
+            points_m: marker_corners_m(side_m),
+            pixels_px: o.corners_px,
+        });
+        index.push(i);
+    }
+    (terms, index)
+}
+
+/// One pass over the frame sets: the fused pose of every frame set.
+#[allow(clippy::too_many_arguments)]
+fn pose_pass(
+    input: &LinkInput<'_>,
+    constellation: &BTreeMap<u32, Isometry3<f64>>,
+    velocities: &[Velocity],
+    previous_pass: &[Option<Isometry3<f64>>],
+    max_px: f64,
+    count: bool,
+) -> (Vec<Option<Fit>>, usize, usize, Vec<InsetStats>) {
+    /// How long a previous frame set's pose still serves as a prior, seconds.
+    const PRIOR_S: f64 = 0.5;
+    let cap_px2 = (4.0 * max_px.max(2.0)).powi(2);
+    let mut fits: Vec<Option<Fit>> = Vec::with_capacity(input.frames.len());
+    let mut last: Option<(f64, Isometry3<f64>)> = None;
+    let mut flips = 0;
+    let mut rejected = 0;
+    let mut inset = vec![InsetStats::default(); input.cameras.len()];
+    for (f, observations) in input.frames.iter().enumerate() {
+        let (terms, index) = frame_terms(input, observations, constellation, &velocities[f]);
+        if terms.is_empty() {
+            fits.push(None);
+            continue;
+        }
+        let prior = last
+            .filter(|(t, _)| input.times_s[f] - t <= PRIOR_S)
+            .map(|(_, x)| x);
+        // Candidates: every planar solution of every view, the prior, the last pass's pose.
+        let mut candidates: Vec<Isometry3<f64>> = Vec::new();
+        for (t, &i) in terms.iter().zip(&index) {
+            let o = &observations[i];
+            let rig_from_camera = input.cameras[o.camera].camera_from_rig.inverse();
+            for (camera_from_marker, _) in &o.solutions {
+                candidates.push(rig_from_camera * camera_from_marker * t.right.inverse());
+            }
+        }
+        candidates.extend(prior);
+        candidates.extend(previous_pass.get(f).copied().flatten());
+        let mut scored: Vec<(f64, Isometry3<f64>)> = candidates
+            .iter()
+            .map(|x| (terms.iter().map(|t| t.truncated_cost(x, cap_px2)).sum(), *x))
+            .collect();
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut starts: Vec<Isometry3<f64>> = Vec::new();
+        for (_, x) in &scored {
+            if starts.iter().all(|s| {
+                let (angle, dist) = pose_distance(s, x);
+                angle > 1f64.to_radians() || dist > 0.005
+            }) {
+                starts.push(*x);
+                if starts.len() == 3 {
+                    break;
+                }
+            }
+        }
+        let mut results: Vec<Fit> = starts
+            .iter()
+            .filter_map(|x| robust_fit(x, &terms, max_px))
+            .collect();
+        // Most views kept, then lowest RMS.
+        results.sort_by(|a, b| {
+            let ka = a.kept.iter().filter(|k| **k).count();
+            let kb = b.kept.iter().filter(|k| **k).count();
+            kb.cmp(&ka).then(a.rms_px.total_cmp(&b.rms_px))
+        });
+        let mut chosen = results.first().cloned();
+        // Equally good, distinct explanations (a planar flip nothing else settles): time decides.
+        if let (Some(best), Some(prior)) = (&chosen, prior) {
+            let kept = best.kept.iter().filter(|k| **k).count();
+            let nearest = results
+                .iter()
+                .filter(|r| r.kept.iter().filter(|k| **k).count() == kept)
+                .filter(|r| r.rms_px <= max_px.min(best.rms_px * 1.5 + 0.1))
+                .min_by(|a, b| {
+                    let da = pose_distance(&a.x, &prior);
+                    let db = pose_distance(&b.x, &prior);
+                    (da.0 + da.1).total_cmp(&(db.0 + db.1))
+                })
+                .cloned();
+            if nearest.is_some() {
+                chosen = nearest;
+            }
+        }
+        if let Some(fit) = &chosen {
+            last = Some((input.times_s[f], fit.x));
+            if count {
+                rejected += fit.rejected;
+                let cameras_kept: BTreeSet<usize> = index
+                    .iter()
+                    .zip(&fit.kept)
+                    .filter(|(_, k)| **k)
+                    .map(|(&i, _)| observations[i].camera)
+                    .collect();
+                if cameras_kept.len() >= 2 {
+                    for ((t, &i), kept) in terms.iter().zip(&index).zip(&fit.kept) {
+                        if *kept {
+                            inset[observations[i].camera].add(t, &fit.x);
+                        }
+                    }
+                }
+                for ((t, &i), kept) in terms.iter().zip(&index).zip(&fit.kept) {
+                    let o = &observations[i];
+                    if !kept || o.solutions.len() < 2 {
+                        continue;
+                    }
+                    let camera_from_marker = t.left * fit.x * t.right;
+                    let d0 = pose_distance(&camera_from_marker, &o.solutions[0].0);
+                    let d1 = pose_distance(&camera_from_marker, &o.solutions[1].0);
+                    let apart = pose_distance(&o.solutions[0].0, &o.solutions[1].0).0;
+                    if apart > 2f64.to_radians() && d1.0 < d0.0 {
+                        flips += 1;
+                    }
+                }
+            }
+        }
+        fits.push(chosen);
+    }
+    (fits, flips, rejected, inset)
+}
+
+/// Least-squares statistics of the corner inset: how far (px) the detected black square's
+/// edges lie inside the edges the fused pose predicts. Blur and the camera's non-linear
+/// response make a detector see a dark square slightly smaller than it is (~0.2 px per edge),
+/// which a single view explains by a wrong distance (~1.5% of it for a 5 cm marker at 1.5 m).
+/// Only views fused with another camera's observe it; see [`corner_outward`].
+#[derive(Debug, Clone, Copy, Default)]
+struct InsetStats {
+    /// Σ residual · unit-inset displacement.
+    num: f64,
+    /// Σ |unit-inset displacement|².
+    den: f64,
+    /// Corners.
+    corners: usize,
+}
+
+impl InsetStats {
+    fn add(&mut self, term: &Term, x: &Isometry3<f64>) {
+        let chain = term.left * x * term.right;
+        let outward = corner_outward(&term.pixels_px);
+        for ((p, px), d) in term.points_m.iter().zip(&term.pixels_px).zip(&outward) {
+            if let Some(q) = term.intrinsics.project(&(chain * p)) {
+                let r = q - px;
+                self.num += r.dot(d);
+                self.den += d.norm_squared();
+                self.corners += 1;
+            }
+        }
+    }
+
+    fn merge(&mut self, other: &Self) {
+        self.num += other.num;
+        self.den += other.den;
+        self.corners += other.corners;
+    }
+
+    /// The inset in px, where enough corners observe it.
+    fn estimate_px(&self) -> Option<f64> {
+        (self.corners >= 32 && self.den > 0.0).then(|| self.num / self.den)
+    }
+}
+
+/// Per corner of a detected quad, the displacement that moves both of its edges outwards by
+/// 1 px (for a square seen head-on, √2 px along the diagonal).
+fn corner_outward(corners_px: &[Point2<f64>; 4]) -> [nalgebra::Vector2<f64>; 4] {
+    let centre = Point2::from(
+        corners_px
+            .iter()
+            .map(|p| p.coords)
+            .sum::<nalgebra::Vector2<f64>>()
+            / 4.0,
+    );
+    let normal = |a: &Point2<f64>, b: &Point2<f64>| {
+        let e = b - a;
+        let n = nalgebra::Vector2::new(e.y, -e.x).normalize();
+        if n.dot(&(a - centre)) < 0.0 { -n } else { n }
+    };
+    let mut out = [nalgebra::Vector2::zeros(); 4];
+    for k in 0..4 {
+        let c = &corners_px[k];
+        let n1 = normal(c, &corners_px[(k + 1) % 4]);
+        let n2 = normal(&corners_px[(k + 3) % 4], c);
+        let m = nalgebra::Matrix2::new(n1.x, n1.y, n2.x, n2.y);
+        out[k] = m.try_inverse().map_or_else(
+            || (c - centre).normalize(),
+            |inv| inv * nalgebra::Vector2::new(1.0, 1.0),
+        );
+    }
+    out
+}
+
+/// Body velocities from a pass's poses: central differences where both neighbours have a
+/// pose, one-sided at the ends of a run, zero for an isolated frame set.
+fn velocities(poses: &[Option<Isometry3<f64>>], times_s: &[f64]) -> Vec<Velocity> {
+    /// Neighbours further apart than this give no velocity, seconds.
+    const MAX_GAP_S: f64 = 0.25;
+    let rate = |a: usize, b: usize| -> Option<Velocity> {
+        let (pa, pb) = (poses[a]?, poses[b]?);
+        let dt = times_s[b] - times_s[a];
+        if dt <= 0.0 || dt > 2.0 * MAX_GAP_S {
+            return None;
+        }
+        let d = pa.inverse() * pb;
+        let w = d.rotation.scaled_axis() / dt;
+        let v = d.translation.vector / dt;
+        Some(Vector6::new(w.x, w.y, w.z, v.x, v.y, v.z))
+    };
+    (0..poses.len())
+        .map(|f| {
+            if poses[f].is_none() {
+                return Velocity::zeros();
+            }
+            let prev = f.checked_sub(1);
+            let next = (f + 1 < poses.len()).then_some(f + 1);
+            prev.zip(next)
+                .and_then(|(p, n)| rate(p, n))
+                .or_else(|| prev.and_then(|p| rate(p, f)))
+                .or_else(|| next.and_then(|n| rate(f, n)))
+                .unwrap_or_else(Velocity::zeros)
+        })
+        .collect()
+}
+
+/// Refits every non-anchor marker's `link_from_marker` over all its kept views, link poses
+/// fixed.
+fn refine_constellation(
+    input: &LinkInput<'_>,
+    constellation: &mut BTreeMap<u32, Isometry3<f64>>,
+    anchor: u32,
+    fits: &[Option<Fit>],
+    velocities: &[Velocity],
+) {
+    let ids: Vec<u32> = constellation.keys().copied().collect();
+    for id in ids {
+        if id == anchor {
+            continue;
+        }
+        let Some(&(_, side_m)) = input.markers.iter().find(|m| m.0 == id) else {
+            continue;
+        };
+        let mut terms = Vec::new();
+        for (f, observations) in input.frames.iter().enumerate() {
+            let Some(fit) = &fits[f] else { continue };
+            for o in observations.iter().filter(|o| o.marker == id) {
+                let cam = &input.cameras[o.camera];
+                terms.push(Term {
+                    intrinsics: cam.intrinsics,
+                    left: cam.camera_from_rig * fit.x * small_motion(&(velocities[f] * o.offset_s)),
+                    right: Isometry3::identity(),
+                    points_m: marker_corners_m(side_m),
+                    pixels_px: o.corners_px,
+                });
+            }
+        }
+        if terms.len() < 2 {
+            continue;
+        }
+        if let Some(fit) = robust_fit(&constellation[&id], &terms, input.max_px) {
+            // Keep the estimate only where most views agree with it.
+            if fit.kept.iter().filter(|k| **k).count() * 2 >= terms.len() {
+                constellation.insert(id, fit.x);
+            }
+        }
+    }
+}
+
+/// Rounds of constellation refinement and pose passes per link.
+const ROUNDS: usize = 4;
+
+fn track_link(input: &LinkInput<'_>) -> LinkResult {
+    let n = input.frames.len();
+    let (mut constellation, anchor, mut warnings) = initial_constellation(input);
+    let Some(anchor) = anchor else {
+        return LinkResult {
+            rig_from_link: vec![None; n],
+            rms_px: vec![None; n],
+            link_from_marker: constellation,
+            flips_corrected: 0,
+            markers_rejected: 0,
+            inset: vec![InsetStats::default(); input.cameras.len()],
+            warnings,
+        };
+    };
+    // Pass 1 without motion compensation, with a loose threshold (views of a moving link by a
+    // camera whose clock is off disagree by a few pixels until velocities are known).
+    let zero = vec![Velocity::zeros(); n];
+    let (mut fits, _, _, _) = pose_pass(
+        input,
+        &constellation,
+        &zero,
+        &vec![None; n],
+        4.0 * input.max_px,
+        false,
+    );
+    let mut flips = 0;
+    let mut rejected = 0;
+    let mut inset = Vec::new();
+    for round in 0..ROUNDS {
+        let poses: Vec<Option<Isometry3<f64>>> =
+            fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect();
+        let vel = velocities(&poses, &input.times_s);
+        refine_constellation(input, &mut constellation, anchor, &fits, &vel);
+        let last = round + 1 == ROUNDS;
+        let (f, fl, rj, ins) = pose_pass(input, &constellation, &vel, &poses, input.max_px, last);
+        fits = f;
+        flips = fl;
+        rejected = rj;
+        inset = ins;
+    }
+    let unplaced_views: usize = input
+        .frames
+        .iter()
+        .flatten()
+        .filter(|o| !constellation.contains_key(&o.marker))
+        .count();
+    if unplaced_views > 0 {
+        warnings.push(format!(
+            "link {:?}: {unplaced_views} views of markers without a place on the link were unused",
+            input.name
+        ));
+    }
+    LinkResult {
+        rig_from_link: fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect(),
+        rms_px: fits.iter().map(|f| f.as_ref().map(|f| f.rms_px)).collect(),
+        link_from_marker: constellation,
+        flips_corrected: flips,
+        markers_rejected: rejected,
+        inset,
+        warnings,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Inputs
+// ---------------------------------------------------------------------------------------------
+
+/// Marker id → (link index, side in metres).
+type MarkerTable = BTreeMap<u32, (usize, f64)>;
+
+/// Checks the description (valid, marker ids unique) and returns its dictionary and
+/// id → (link, side).
+fn check_object(
+    object: &ObjectDescription,
+) -> Result<(ArucoDictionary, MarkerTable), AnnotateError> {
+    let mut marker_of: MarkerTable = BTreeMap::new();
+    for (l, link) in object.links.iter().enumerate() {
+        for m in &link.markers {
+            if let Some((first, _)) = marker_of.insert(m.id, (l, m.side_m)) {
+                return Err(AnnotateError::DuplicateMarkerId {
+                    object_id: object.object_id.clone(),
+                    id: m.id,
+                    first_link: object.links[first].name.clone(),
+                    second_link: link.name.clone(),
+                });
+            }
+        }
+    }
+    object
+        .validate()
+        .map_err(|source| AnnotateError::InvalidObject {
+            object_id: object.object_id.clone(),
+            source,
+        })?;
+    let dictionary = ArucoDictionary::by_name(&object.dictionary).ok_or_else(|| {
+        AnnotateError::InvalidObject {
+            object_id: object.object_id.clone(),
+            source: CaptureError::InvalidInput {
+                what: format!("unknown marker dictionary {:?}", object.dictionary),
+            },
+        }
+    })?;
+    Ok((dictionary, marker_of))
+}
+
+/// Checks the rig against the take and returns the colour cameras and the reference stream.
+fn check_rig(
+    take: &Take,
+    rig: &Rig,
+    options: &TrackOptions,
+) -> Result<(Vec<ColourCamera>, String), AnnotateError> {
+    let mismatch = |reason: String| AnnotateError::RigMismatch {
+        rig_id: rig.id.clone(),
+        reason,
+        path: take.path().to_owned(),
+    };
+    rig.validate().map_err(|e| mismatch(e.to_string()))?;
+    let take_uncalibrated = take
+        .session()
+        .extra
+        .get(META_CALIBRATED)
+        .is_some_and(|v| v == "false");
+    if rig.id == NOMINAL_RIG_ID || (take_uncalibrated && rig == take.rig()) {
+        return Err(AnnotateError::Uncalibrated {
+            rig_id: rig.id.clone(),
+            path: take.path().to_owned(),
+        });
+    }
+    let mut cameras = Vec::new();
+    for stream in take
+        .streams()
+        .iter()
+        .filter(|s| s.kind == StreamKind::Color)
+    {
+        let cam = rig.camera(&stream.name).map_err(|_| {
+            mismatch(format!(
+                "the take's colour stream {:?} is not in the rig (rig streams: {})",
+                stream.name,
+                rig.cameras
+                    .iter()
+                    .map(|c| c.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?;
+        if cam.kind != StreamKind::Color {
+            return Err(mismatch(format!(
+                "stream {:?} is a colour stream in the take but not in the rig",
+                stream.name
+            )));
+        }
+        if cam.intrinsics.size() != (stream.width, stream.height) {
+            return Err(mismatch(format!(
+                "stream {:?} has {}x{} images but the rig calibrates it at {}x{}",
+                stream.name,
+                stream.width,
+                stream.height,
+                cam.intrinsics.width_px,
+                cam.intrinsics.height_px
+            )));
+        }
+        cameras.push(ColourCamera {
+            name: stream.name.clone(),
+            intrinsics: cam.intrinsics,
+            camera_from_rig: *cam.camera_from_rig.isometry(),
+        });
+    }
+    if cameras.is_empty() {
+        return Err(mismatch("the take has no colour stream".into()));
+    }
+    let reference = match &options.reference {
+        Some(r) => r.clone(),
+        None => rig
+            .cameras
+            .iter()
+            .find(|c| c.kind == StreamKind::Depth && take.stream(&c.name).is_ok())
+            .or_else(|| {
+                rig.cameras
+                    .iter()
+                    .find(|c| c.kind == StreamKind::Color && take.stream(&c.name).is_ok())
+            })
+            .map(|c| c.name.clone())
+            .ok_or_else(|| mismatch("no stream of the rig is in the take".into()))?,
+    };
+    rig.camera(&reference).map_err(|_| {
+        mismatch(format!(
+            "the reference stream {reference:?} is not in the rig"
+        ))
+    })?;
+    take.stream(&reference)?;
+    Ok((cameras, reference))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Public entry points
+// ---------------------------------------------------------------------------------------------
+
+/// Tracks every link of `object` through `take`, with the calibrated `rig` (which must have the
+/// take's colour streams at their image sizes). See the module documentation for the method.
+///
+/// `progress(done, total)` is called on the caller's thread as frame sets are detected.
+///
+/// # Errors
+/// An uncalibrated rig ([`AnnotateError::Uncalibrated`]), a rig that does not fit the take
+/// ([`AnnotateError::RigMismatch`]), an invalid description or duplicate marker ids, a take
+/// that cannot be read, and a base link that is never seen ([`AnnotateError::BaseNeverSeen`]).
+pub fn track_take(
+    take: &Take,
+    rig: &Rig,
+    object: &ObjectDescription,
+    options: &TrackOptions,
+    progress: &dyn Fn(usize, usize),
+) -> Result<Tracking, AnnotateError> {
+    if !(options.min_marker_px.is_finite()
+        && options.min_marker_px >= 0.0
+        && options.max_reprojection_px.is_finite()
+        && options.max_reprojection_px > 0.0)
+    {
+        return Err(AnnotateError::InvalidOptions(format!(
+            "min_marker_px {} must be ≥ 0 and max_reprojection_px {} > 0",
+            options.min_marker_px, options.max_reprojection_px
+        )));
+    }
+    let (dictionary, marker_of) = check_object(object)?;
+    let (cameras, reference) = check_rig(take, rig, options)?;
+    let reference_from_rig = *rig
+        .camera(&reference)
+        .map_err(|e| AnnotateError::RigMismatch {
+            rig_id: rig.id.clone(),
+            reason: e.to_string(),
+            path: take.path().to_owned(),
+        })?
+        .camera_from_rig
+        .isometry();
+    let stream_names: Vec<String> = cameras.iter().map(|c| c.name.clone()).collect();
+    let (sets, truncated) =
+        detect_take(take, Some(&reference), &stream_names, dictionary, progress)?;
+    let mut warnings: Vec<String> = truncated.into_iter().collect();
+
+    // Visibility and unknown ids.
+    let n_links = object.links.len();
+    let mut seen_by: Vec<BTreeMap<String, usize>> = vec![BTreeMap::new(); n_links];
+    let mut unknown: BTreeMap<u32, usize> = BTreeMap::new();
+    let mut too_small = 0usize;
+    for set in &sets {
+        let mut unknown_here = BTreeSet::new();
+        for (c, view) in set.cameras.iter().enumerate() {
+            let Some(view) = view else { continue };
+            let mut links_here = BTreeSet::new();
+            for d in &view.markers {
+                match marker_of.get(&d.id) {
+                    Some((l, _)) => {
+                        if shortest_side_px(&d.corners_px) >= options.min_marker_px {
+                            links_here.insert(*l);
+                        } else {
+                            too_small += 1;
+                        }
+                    }
+                    None => {
+                        unknown_here.insert(d.id);
+                    }
+                }
+            }
+            for l in links_here {
+                *seen_by[l].entry(cameras[c].name.clone()).or_default() += 1;
+            }
+        }
+        for id in unknown_here {
+            *unknown.entry(id).or_default() += 1;
+        }
+    }
+    if !unknown.is_empty() {
+        warnings.push(format!(
+            "marker ids not in the description {:?} were seen (id: frame sets): {}",
+            object.object_id,
+            unknown
+                .iter()
+                .map(|(id, n)| format!("{id}: {n}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
+    if too_small > 0 {
+        warnings.push(format!(
+            "{too_small} marker views smaller than {} px were ignored",
+            options.min_marker_px
+        ));
+    }
+
+    // Planar solutions per link, in parallel over links.
+    let t0 = sets.first().map_or(0, |s| s.timestamp_ns);
+    let times_s: Vec<f64> = sets
+        .iter()
+        .map(|s| (s.timestamp_ns.saturating_sub(t0)) as f64 * 1e-9)
+        .collect();
+    // Per link: planar solutions, constellation, poses (in parallel over links). Then the
+    // cameras' corner insets from the views fused across cameras; while they change, the
+    // corners are corrected and the links tracked again.
+    let mut inset_px = vec![0.0; cameras.len()];
+    let mut results: Vec<LinkResult> = Vec::new();
+    for round in 0..MAX_INSET_ROUNDS {
+        results = (0..n_links)
+            .into_par_iter()
+            .map(|l| {
+                let frames = link_observations(l, &sets, &cameras, &marker_of, options, &inset_px)?;
+                let input = LinkInput {
+                    name: &object.links[l].name,
+                    markers: object.links[l]
+                        .markers
+                        .iter()
+                        .map(|m| (m.id, m.side_m))
+                        .collect(),
+                    frames,
+                    times_s: times_s.clone(),
+                    cameras: &cameras,
+                    max_px: options.max_reprojection_px,
+                };
+                Ok(track_link(&input))
+            })
+            .collect::<Result<Vec<_>, AnnotateError>>()?;
+        let mut changed = false;
+        for (c, inset) in inset_px.iter_mut().enumerate() {
+            let mut stats = InsetStats::default();
+            for r in &results {
+                if let Some(s) = r.inset.get(c) {
+                    stats.merge(s);
+                }
+            }
+            if let Some(delta) = stats.estimate_px() {
+                let next = (*inset + delta).clamp(-MAX_INSET_PX, MAX_INSET_PX);
+                changed |= (next - *inset).abs() > 0.01;
+                *inset = next;
+            }
+        }
+        if !changed || round + 1 == MAX_INSET_ROUNDS {
+            break;
+        }
+    }
+
+    let mut links = Vec::with_capacity(n_links);
+    for (l, result) in results.into_iter().enumerate() {
+        let link = &object.links[l];
+        if l == 0 && result.link_from_marker.is_empty() {
+            return Err(AnnotateError::BaseNeverSeen {
+                link: link.name.clone(),
+                markers: link.markers.iter().map(|m| m.id).collect(),
+                frame_sets: sets.len(),
+                path: take.path().to_owned(),
+            });
+        }
+        warnings.extend(result.warnings);
+        let poses: Vec<Option<Transform<Camera, Link>>> = result
+            .rig_from_link
+            .iter()
+            .map(|x| x.map(|x| Transform::from_isometry(reference_from_rig * x)))
+            .collect();
+        let frames_seen = poses.iter().filter(|p| p.is_some()).count();
+        if frames_seen == 0 {
+            warnings.push(format!(
+                "link {:?} (markers {:?}) is never seen",
+                link.name,
+                link.markers.iter().map(|m| m.id).collect::<Vec<_>>()
+            ));
+        }
+        links.push(LinkTracking {
+            name: link.name.clone(),
+            poses,
+            rms_px: result.rms_px,
+            link_from_marker: result
+                .link_from_marker
+                .iter()
+                .map(|(id, x)| (*id, Transform::from_isometry(*x)))
+                .collect(),
+            seen_by: std::mem::take(&mut seen_by[l]),
+            frames_seen,
+            flips_corrected: result.flips_corrected,
+            markers_rejected: result.markers_rejected,
+        });
+    }
+    Ok(Tracking {
+        corner_inset_px: cameras
+            .iter()
+            .zip(&inset_px)
+            .map(|(c, i)| (c.name.clone(), *i))
+            .collect(),
+        reference,
+        frames: sets
+            .iter()
+            .map(|s| TrackedFrame {
+                index: s.index,
+                timestamp_ns: s.timestamp_ns,
+            })
+            .collect(),
+        links,
+        warnings,
+    })
+}
+
+/// Rounds of corner-inset estimation (each tracks every link once).
+const MAX_INSET_ROUNDS: usize = 4;
+/// Largest corner inset accepted, pixels.
+const MAX_INSET_PX: f64 = 1.5;
+
+/// Every frame set's views of link `l` with their planar solutions, corners moved out by each
+/// camera's inset.
+fn link_observations(
+    l: usize,
+    sets: &[SetDetections],
+    cameras: &[ColourCamera],
+    marker_of: &MarkerTable,
+    options: &TrackOptions,
+    inset_px: &[f64],
+) -> Result<Vec<Vec<Observation>>, AnnotateError> {
+    let cv_cameras = cameras
+        .iter()
+        .map(|c| cv_camera(&c.intrinsics))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut frames = Vec::with_capacity(sets.len());
+    for set in sets {
+        let mut obs = Vec::new();
+        for (c, view) in set.cameras.iter().enumerate() {
+            let Some(view) = view else { continue };
+            for d in &view.markers {
+                let Some(&(link, side_m)) = marker_of.get(&d.id) else {
+                    continue;
+                };
+                if link != l || shortest_side_px(&d.corners_px) < options.min_marker_px {
+                    continue;
+                }
+                let mut corners_px = d.corners_px;
+                if inset_px[c] != 0.0 {
+                    let outward = corner_outward(&d.corners_px);
+                    for (p, o) in corners_px.iter_mut().zip(&outward) {
+                        *p += o * inset_px[c];
+                    }
+                }
+                let (k_mat, dist) = &cv_cameras[c];
+                let solutions = planar_solutions(k_mat, dist, side_m, &corners_px)?;
+                if solutions.is_empty() {
+                    continue;
+                }
+                obs.push(Observation {
+                    camera: c,
+                    marker: d.id,
+                    offset_s: (i128::from(view.timestamp_ns) - i128::from(set.timestamp_ns)) as f64
+                        * 1e-9,
+                    corners_px,
+                    solutions,
+                });
+            }
+        }
+        frames.push(obs);
+    }
+    Ok(frames)
+}
+
+fn shortest_side_px(corners_px: &[Point2<f64>; 4]) -> f64 {
+    (0..4)
+        .map(|k| (corners_px[k] - corners_px[(k + 1) % 4]).norm())
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Detects markers in every frame set of `take` (all colour streams; no rig needed) and
+/// compares them with `object`: ids seen that it does not list, ids it lists that are never
+/// seen, and in how many frame sets each link shows at least one marker.
+///
+/// # Errors
+/// An invalid description or duplicate marker ids, and a take that cannot be read.
+pub fn check_recording(
+    take: &Take,
+    object: &ObjectDescription,
+) -> Result<RecordingCheck, AnnotateError> {
+    let (dictionary, marker_of) = check_object(object)?;
+    let streams: Vec<String> = take
+        .streams()
+        .iter()
+        .filter(|s| s.kind == StreamKind::Color)
+        .map(|s| s.name.clone())
+        .collect();
+    let (sets, _) = detect_take(take, None, &streams, dictionary, &|_, _| {})?;
+    let mut check = RecordingCheck::default();
+    let mut seen_ids = BTreeSet::new();
+    let mut link_frames = vec![0usize; object.links.len()];
+    for set in &sets {
+        let ids: BTreeSet<u32> = set
+            .cameras
+            .iter()
+            .flatten()
+            .flat_map(|v| v.markers.iter().map(|d| d.id))
+            .collect();
+        let mut links_here = BTreeSet::new();
+        for id in ids {
+            match marker_of.get(&id) {
+                Some((l, _)) => {
+                    links_here.insert(*l);
+                    seen_ids.insert(id);
+                }
+                None => *check.unknown_ids.entry(id).or_default() += 1,
+            }
+        }
+        for l in links_here {
+            link_frames[l] += 1;
+        }
+    }
+    check.never_seen = object
+        .links
+        .iter()
+        .flat_map(|l| l.markers.iter().map(|m| m.id))
+        .filter(|id| !seen_ids.contains(id))
+        .collect();
+    check.per_link_frames = object
+        .links
+        .iter()
+        .zip(link_frames)
+        .map(|(l, n)| (l.name.clone(), n))
+        .collect();
+    Ok(check)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn camera() -> CameraIntrinsics {
+        CameraIntrinsics::new(
+            1280,
+            720,
+            900.0,
+            905.0,
+            640.0,
+            360.0,
+            pokenet_geom::BrownConrady::from_slice(&[-0.1, 0.05, 0.001, -0.002, 0.01]).unwrap(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn projection_jacobian_matches_finite_differences() {
+        let k = camera();
+        let p = Point3::new(0.3, -0.2, 1.4);
+        let (_, j) = project_with_jacobian(&k, &p).unwrap();
+        for axis in 0..3 {
+            let mut dp = Vector3::zeros();
+            dp[axis] = 1e-6;
+            let a = k.project(&(p + dp)).unwrap();
+            let b = k.project(&(p - dp)).unwrap();
+            let numeric = (a - b) / 2e-6;
+            assert!((numeric.x - j[(0, axis)]).abs() < 1e-3, "{numeric} vs {j}");
+            assert!((numeric.y - j[(1, axis)]).abs() < 1e-3, "{numeric} vs {j}");
+        }
+    }
+
+    #[test]
+    fn refinement_recovers_a_pose_from_two_markers_and_drops_a_bad_one() {
+        let k = camera();
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.1, -0.05, 1.5),
+            UnitQuaternion::from_euler_angles(0.3, -0.4, 0.2),
+        );
+        let link_from_markers = [
+            Isometry3::identity(),
+            Isometry3::from_parts(
+                Translation3::new(0.2, 0.0, 0.05),
+                UnitQuaternion::from_euler_angles(0.0, 0.5, 0.0),
+            ),
+            Isometry3::from_parts(
+                Translation3::new(-0.15, 0.1, 0.0),
+                UnitQuaternion::identity(),
+            ),
+        ];
+        let points_m = marker_corners_m(0.05);
+        let mut terms: Vec<Term> = link_from_markers
+            .iter()
+            .map(|right| {
+                let pixels_px = points_m.map(|p| k.project(&(truth * right * p)).unwrap());
+                Term {
+                    intrinsics: k,
+                    left: Isometry3::identity(),
+                    right: *right,
+                    points_m,
+                    pixels_px,
+                }
+            })
+            .collect();
+        // The third marker's corners are 6 px off, in a pattern no pose explains.
+        for (k, p) in terms[2].pixels_px.iter_mut().enumerate() {
+            p.x += if k % 2 == 0 { 6.0 } else { -6.0 };
+        }
+        let start = truth * small_motion(&Vector6::new(0.02, -0.03, 0.01, 0.01, 0.02, -0.03));
+        let fit = robust_fit(&start, &terms, 2.0).unwrap();
+        assert_eq!(fit.kept, vec![true, true, false]);
+        assert_eq!(fit.rejected, 1);
+        let (angle, dist) = pose_distance(&fit.x, &truth);
+        assert!(angle < 1e-8 && dist < 1e-8, "{angle} rad, {dist} m");
+        assert!(fit.rms_px < 1e-6);
+    }
+
+    #[test]
+    fn consensus_finds_the_constant_candidate() {
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.2, 0.01, 0.0),
+            UnitQuaternion::from_euler_angles(0.1, 0.0, 0.0),
+        );
+        let samples: Vec<Vec<Isometry3<f64>>> = (0..20)
+            .map(|i| {
+                let wrong = Isometry3::from_parts(
+                    Translation3::new(0.2, 0.01 * f64::from(i), 0.1),
+                    UnitQuaternion::from_euler_angles(0.05 * f64::from(i), 0.3, 0.0),
+                );
+                if i % 2 == 0 {
+                    vec![wrong, truth]
+                } else {
+                    vec![truth, wrong]
+                }
+            })
+            .collect();
+        let (found, support) = consensus(&samples).unwrap();
+        assert_eq!(support, 20);
+        let (angle, dist) = pose_distance(&found, &truth);
+        assert!(angle < 1e-9 && dist < 1e-9);
+    }
+}
