@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point3, UnitQuaternion, Vector3};
 use pokenet_calibration::{ArucoDictionary, Board, BoardKind};
 use pokenet_capture::{
     ColorImageRef, LinkMarkers, MarkerSpec, OBJECT_FORMAT_VERSION, ObjectDescription,
@@ -24,6 +24,9 @@ use crate::motion::{MotionConfig, MotionScript};
 use crate::object::{ArticulatedObject, Category, Support};
 use crate::render::{CameraRenderer, Lighting, RenderOptions, RenderedView, SceneItem};
 use crate::rig::RigConfig;
+
+/// Bounding radius a shared rig is sized for (`SimConfig::rig_seed`), metres.
+const SHARED_RIG_RADIUS_M: f64 = 0.6;
 use crate::scene::{Environment, HandModel, SceneModel};
 use crate::sensor::{
     ColorSensorConfig, ColorTakeSettings, DepthSensorConfig, color_image, depth_image,
@@ -125,7 +128,12 @@ pub struct SimConfig {
     pub operator: String,
     /// What is filmed.
     pub subject: Subject,
-    /// Seed of the rig placement and lens; defaults to the take seed.
+    /// Seed of the rig placement and lens; defaults to the take seed. Given explicitly, the rig
+    /// is a *shared* rig, as in a lab where one rig films a board and then many objects: its
+    /// geometry (the cameras relative to each other, the lenses) depends on this seed alone,
+    /// sized for objects of up to 0.6 m bounding radius (larger ones are seen in part), and the whole rig is moved across the
+    /// floor to face whatever is filmed. So a board take and object takes with the same `rig_seed` share one
+    /// calibration.
     #[serde(default)]
     pub rig_seed: Option<u64>,
     /// Capture timing and files.
@@ -631,7 +639,28 @@ pub fn simulate_into(
         }
         None => (Point3::new(0.0, 0.0, 1.1), 0.6, -Vector3::y()),
     };
-    let sim_rig = rig::generate(&config.rig, &center, radius, &front, &mut rig_rng)?;
+    let sim_rig = if config.rig_seed.is_some() {
+        // A shared rig: generated around a canonical workspace (aimed at 0.8 m, a typical
+        // object's middle), then moved across the floor to the subject; a translation keeps
+        // every camera's pose relative to the others, and the cameras keep their height.
+        let canonical = Point3::new(0.0, 0.0, 0.8);
+        let mut shared = rig::generate(
+            &config.rig,
+            &canonical,
+            SHARED_RIG_RADIUS_M,
+            &front,
+            &mut rig_rng,
+        )?;
+        let shift: Transform<pokenet_geom::frame::World, pokenet_geom::frame::World> =
+            Transform::from_parts(
+                Vector3::new(center.x - canonical.x, center.y - canonical.y, 0.0),
+                UnitQuaternion::identity(),
+            );
+        shared.world_from_rig = shift * shared.world_from_rig;
+        shared
+    } else {
+        rig::generate(&config.rig, &center, radius, &front, &mut rig_rng)?
+    };
 
     // The board's path needs the rig; boards are filmed in an empty room.
     let board_path = match &board_motion {

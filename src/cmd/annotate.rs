@@ -130,13 +130,7 @@ pub fn run(annotate: &Annotate) -> anyhow::Result<ExitCode> {
 /// The rig: the file given, else the take's own when it was recorded calibrated.
 fn rig_for(recording: &Path, rig: Option<&Path>) -> anyhow::Result<pokenet_geom::Rig> {
     if let Some(path) = rig {
-        let head = std::fs::read(path)
-            .with_context(|| format!("reading the rig file {}", path.display()))?;
-        return if head.starts_with(b"%YAML") {
-            Ok(pokenet_calibration::load_rig(path)?)
-        } else {
-            Ok(pokenet_capture::load_rig(path)?)
-        };
+        return super::capture::read_rig(path);
     }
     let take = Take::open(recording).with_context(|| format!("opening {}", recording.display()))?;
     if take

@@ -39,7 +39,7 @@ pub enum Capture {
 
 /// Reads a rig file: `pokenet calib rig`'s `FileStorage` YAML (it starts with `%YAML:1.0`), else
 /// the serde form of the rig.
-fn read_rig(path: &Path) -> anyhow::Result<pokenet_geom::Rig> {
+pub(crate) fn read_rig(path: &Path) -> anyhow::Result<pokenet_geom::Rig> {
     let head =
         std::fs::read(path).with_context(|| format!("reading the rig file {}", path.display()))?;
     if head.starts_with(b"%YAML") {

@@ -32,7 +32,7 @@ pub struct Args {
     pub seed: u64,
     /// Seed of the rig (camera placement and lenses) shared by the board take and every object
     /// take, as in a real session.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 2)]
     pub rig_seed: u64,
     /// Poses the calibration board is held at.
     #[arg(long, default_value_t = 40)]
@@ -159,7 +159,7 @@ fn annotate_takes(
     out
 }
 
-fn annotation_text(rows: &[AnnotationSummary]) -> String {
+fn annotation_text(rows: &[AnnotationSummary], labels_dir: &std::path::Path) -> String {
     let f = |v: Option<f64>, d: usize| v.map_or_else(|| "-".into(), |v| format!("{v:.d$}"));
     let mut table_rows = Vec::new();
     for r in rows {
@@ -182,8 +182,10 @@ fn annotation_text(rows: &[AnnotationSummary]) -> String {
             }
         }
     }
-    let mut text =
-        String::from("labels against the virtual lab's truth (labels in demo-out/labels/)\n");
+    let mut text = format!(
+        "labels against the virtual lab's truth (labels in {})\n",
+        labels_dir.display()
+    );
     text += &table(
         &[
             "TAKE",
@@ -463,7 +465,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         "frames and dropped frames per stream ({streams}); each take has a .truth.json beside it"
     );
     println!();
-    print_text(&annotation_text(&annotation))?;
+    print_text(&annotation_text(&annotation, &args.out.join("labels")))?;
     println!(
         "next: `pokenet inspect {}` for the full report",
         summaries
