@@ -434,3 +434,49 @@ fn bad_input_gets_a_clear_error_and_no_calibration_file() {
     assert!(e.contains("junk.yaml"), "{e}");
     assert!(!out.exists(), "no calibration file after a failure");
 }
+
+/// A calibration that is poor but usable (few views) is written, with its warnings in the report.
+#[test]
+fn poor_but_usable_calibration_is_written_with_warnings() {
+    let dir = tempfile::tempdir().unwrap();
+    let board = chessboard(dir.path());
+    let images = some_images(&dir.path().join("few"), 8, false);
+    let out = dir.path().join("few.yaml");
+    let json = ok(&[
+        "calib",
+        "intrinsics",
+        "--board",
+        s(&board),
+        "--images",
+        s(&images),
+        "--out",
+        s(&out),
+        "--json",
+    ]);
+    let v: Value = serde_json::from_str(&json).unwrap();
+    let warnings: Vec<&str> = v["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w.as_str().unwrap())
+        .collect();
+    assert!(
+        warnings.iter().any(|w| w.contains("only 8 views")),
+        "{warnings:?}"
+    );
+    assert!(pokenet_calibration::load_intrinsics(&out).is_ok());
+    let text = ok(&[
+        "calib",
+        "intrinsics",
+        "--board",
+        s(&board),
+        "--images",
+        s(&images),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        text.contains("warnings:") && text.contains("only 8 views"),
+        "{text}"
+    );
+}
