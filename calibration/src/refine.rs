@@ -248,6 +248,8 @@ pub(crate) fn refine(
         let mut r0 = Vec::new();
         let mut rp = Vec::new();
         let mut rm = Vec::new();
+        let mut scratch_cameras = cameras.to_vec();
+        let mut scratch_poses = poses.to_vec();
         for o in obs {
             let state = State {
                 cameras,
@@ -266,65 +268,47 @@ pub(crate) fn refine(
                     if e <= HUBER_PX { 1.0 } else { HUBER_PX / e }
                 })
                 .collect();
-            // The parameters this observation depends on, with their numeric derivatives.
+            // The parameters this observation depends on, with their numeric (central)
+            // derivatives; one parameter at a time is perturbed in scratch copies.
             let mut cols: Vec<(usize, Vec<f64>)> = Vec::new();
             let ci = o.camera;
+            let residuals =
+                |cams: &[RefineCamera], pose_list: &[Isometry3<f64>], out: &mut Vec<f64>| {
+                    State {
+                        cameras: cams,
+                        poses: pose_list,
+                        aspect: aspect.clone(),
+                    }
+                    .residuals(o, out);
+                };
+            let central = |rp: &[f64], rm: &[f64], hstep: f64| -> Vec<f64> {
+                rp.iter()
+                    .zip(rm)
+                    .map(|(a, b)| (a - b) / (2.0 * hstep))
+                    .collect()
+            };
             for (i, slot) in lay.intrinsics[ci].iter().enumerate() {
                 let Some(j) = slot else { continue };
                 let hstep = steps_intr[i];
-                let mut plus = cameras.to_vec();
-                plus[ci].intrinsics[i] += hstep;
-                let mut minus = cameras.to_vec();
-                minus[ci].intrinsics[i] -= hstep;
-                State {
-                    cameras: &plus,
-                    poses,
-                    aspect: aspect.clone(),
-                }
-                .residuals(o, &mut rp);
-                State {
-                    cameras: &minus,
-                    poses,
-                    aspect: aspect.clone(),
-                }
-                .residuals(o, &mut rm);
-                cols.push((
-                    *j,
-                    rp.iter()
-                        .zip(&rm)
-                        .map(|(a, b)| (a - b) / (2.0 * hstep))
-                        .collect(),
-                ));
+                scratch_cameras[ci].intrinsics[i] = cameras[ci].intrinsics[i] + hstep;
+                residuals(&scratch_cameras, poses, &mut rp);
+                scratch_cameras[ci].intrinsics[i] = cameras[ci].intrinsics[i] - hstep;
+                residuals(&scratch_cameras, poses, &mut rm);
+                scratch_cameras[ci].intrinsics[i] = cameras[ci].intrinsics[i];
+                cols.push((*j, central(&rp, &rm, hstep)));
             }
             if let Some(j) = lay.extrinsic[ci] {
                 for k in 0..6 {
                     let hstep = 1e-6;
                     let mut d = [0.0; 6];
                     d[k] = hstep;
-                    let mut plus = cameras.to_vec();
-                    plus[ci].camera_from_rig = perturb(&cameras[ci].camera_from_rig, &d);
+                    scratch_cameras[ci].camera_from_rig = perturb(&cameras[ci].camera_from_rig, &d);
+                    residuals(&scratch_cameras, poses, &mut rp);
                     d[k] = -hstep;
-                    let mut minus = cameras.to_vec();
-                    minus[ci].camera_from_rig = perturb(&cameras[ci].camera_from_rig, &d);
-                    State {
-                        cameras: &plus,
-                        poses,
-                        aspect: aspect.clone(),
-                    }
-                    .residuals(o, &mut rp);
-                    State {
-                        cameras: &minus,
-                        poses,
-                        aspect: aspect.clone(),
-                    }
-                    .residuals(o, &mut rm);
-                    cols.push((
-                        j + k,
-                        rp.iter()
-                            .zip(&rm)
-                            .map(|(a, b)| (a - b) / (2.0 * hstep))
-                            .collect(),
-                    ));
+                    scratch_cameras[ci].camera_from_rig = perturb(&cameras[ci].camera_from_rig, &d);
+                    residuals(&scratch_cameras, poses, &mut rm);
+                    scratch_cameras[ci].camera_from_rig = cameras[ci].camera_from_rig;
+                    cols.push((j + k, central(&rp, &rm, hstep)));
                 }
             }
             let pj = lay.pose[o.pose];
@@ -332,30 +316,13 @@ pub(crate) fn refine(
                 let hstep = 1e-6;
                 let mut d = [0.0; 6];
                 d[k] = hstep;
-                let mut plus = poses.to_vec();
-                plus[o.pose] = perturb(&poses[o.pose], &d);
+                scratch_poses[o.pose] = perturb(&poses[o.pose], &d);
+                residuals(cameras, &scratch_poses, &mut rp);
                 d[k] = -hstep;
-                let mut minus = poses.to_vec();
-                minus[o.pose] = perturb(&poses[o.pose], &d);
-                State {
-                    cameras,
-                    poses: &plus,
-                    aspect: aspect.clone(),
-                }
-                .residuals(o, &mut rp);
-                State {
-                    cameras,
-                    poses: &minus,
-                    aspect: aspect.clone(),
-                }
-                .residuals(o, &mut rm);
-                cols.push((
-                    pj + k,
-                    rp.iter()
-                        .zip(&rm)
-                        .map(|(a, b)| (a - b) / (2.0 * hstep))
-                        .collect(),
-                ));
+                scratch_poses[o.pose] = perturb(&poses[o.pose], &d);
+                residuals(cameras, &scratch_poses, &mut rm);
+                scratch_poses[o.pose] = poses[o.pose];
+                cols.push((pj + k, central(&rp, &rm, hstep)));
             }
             for (a, (ja, da)) in cols.iter().enumerate() {
                 let mut ga = 0.0;
