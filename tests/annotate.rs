@@ -264,3 +264,24 @@ fn batch_is_resumable_lists_failures_and_shards() {
     );
     assert!(!one.join("labels.json").exists());
 }
+
+/// `bench annotate` prints both rates (the figures are the benchmark's, not asserted here).
+#[test]
+fn bench_annotate_reports_both_rates() {
+    let o = pokenet(&[
+        os("bench"),
+        os("annotate"),
+        os("--seconds"),
+        os("1"),
+        os("--json"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["frame_sets"].as_u64().unwrap() > 10, "{v}");
+    assert_eq!(v["cameras"], 2);
+    assert!(
+        v["detect_sets_per_s"].as_f64().unwrap() > 0.0
+            && v["annotate_sets_per_s"].as_f64().unwrap() > 0.0,
+        "{v}"
+    );
+}

@@ -89,7 +89,8 @@ pub use pipeline::{AnnotateOptions, TakeAnnotation, annotate_take, sha256_file};
 pub use qa::qa_pictures;
 pub use track::{ChildLink, ParentLink, PoseTrack};
 pub use tracking::{
-    LinkTracking, RecordingCheck, TrackOptions, TrackedFrame, Tracking, check_recording, track_take,
+    LinkTracking, RecordingCheck, TrackOptions, TrackedFrame, Tracking, check_recording,
+    detect_only, track_take,
 };
 
 #[cfg(test)]

@@ -1376,6 +1376,26 @@ fn check_rig(
 // Public entry points
 // ---------------------------------------------------------------------------------------------
 
+/// Raw marker detection over a take, for benchmarks: decodes every frame set and runs the
+/// tracker's ArUco detection (sub-pixel corners) in every colour stream of `rig`, in parallel,
+/// and nothing else. Returns the number of frame sets.
+pub fn detect_only(
+    take: &Take,
+    rig: &Rig,
+    object: &ObjectDescription,
+) -> Result<usize, AnnotateError> {
+    let (dictionary, _) = check_object(object)?;
+    let streams: Vec<String> = rig
+        .cameras
+        .iter()
+        .filter(|c| c.kind == StreamKind::Color)
+        .map(|c| c.name.clone())
+        .collect();
+    let reference = rig.cameras.first().map(|c| c.name.clone());
+    let (sets, _) = detect_take(take, reference.as_deref(), &streams, dictionary, &|_, _| {})?;
+    Ok(sets.len())
+}
+
 /// Tracks every link of `object` through `take`, with the calibrated `rig` (which must have the
 /// take's colour streams at their image sizes). See the module documentation for the method.
 ///

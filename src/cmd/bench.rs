@@ -1,10 +1,11 @@
 //! `pokenet bench …`: benchmarks that print a table of what they measured.
 
 use std::process::ExitCode;
+use std::time::Instant;
 
 use anyhow::Context;
 use pokenet_capture::{ChunkCompression, ColorEncoding};
-use pokenet_sim::{Category, FrameSink, SimConfig, StageTiming, simulate_into};
+use pokenet_sim::{Category, FrameSink, SimConfig, StageTiming, simulate, simulate_into};
 use serde::Serialize;
 
 use super::{print_json, print_text, table};
@@ -18,6 +19,26 @@ pub enum Bench {
     /// Recording throughput: 2 colour 1280x720 + 1 depth 640x480 synthetic cameras into a take,
     /// per compression and colour encoding, and the writer thread's CPU time.
     Capture(CaptureArgs),
+    /// Annotation throughput (tracking and joint fitting) on a virtual-lab take at 30 fps, next to
+    /// raw marker detection on the same frames.
+    Annotate(AnnotateArgs),
+}
+
+/// Options of `pokenet bench annotate`.
+#[derive(Debug, clap::Args)]
+pub struct AnnotateArgs {
+    /// Category of the object filmed.
+    #[arg(long, default_value = "microwave")]
+    pub category: String,
+    /// Seconds of demonstration.
+    #[arg(long, default_value_t = 4.0)]
+    pub seconds: f64,
+    /// Seed (rig seed 2, as the demo's).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Print the figures as JSON on standard output.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Options of `pokenet bench capture`.
@@ -94,7 +115,108 @@ pub fn run(bench: &Bench) -> anyhow::Result<ExitCode> {
     match bench {
         Bench::Sim(args) => sim(args),
         Bench::Capture(args) => capture(args),
+        Bench::Annotate(args) => annotate(args),
     }
+}
+
+#[derive(Debug, Serialize)]
+struct AnnotateBench {
+    frame_sets: usize,
+    cameras: usize,
+    detect_sets_per_s: f64,
+    annotate_sets_per_s: f64,
+    ratio_to_detection: f64,
+    real_time_factor_at_30fps: f64,
+}
+
+fn annotate(args: &AnnotateArgs) -> anyhow::Result<ExitCode> {
+    let category: Category = args.category.parse().map_err(anyhow::Error::msg)?;
+    let dir = tempfile::tempdir().context("creating a temporary folder")?;
+    let mut config = SimConfig::object(category, args.seed);
+    config.rig_seed = Some(2);
+    config.capture.max_duration_s = args.seconds;
+    config.capture.writer.color_encoding = ColorEncoding::Mono8;
+    let recording = dir.path().join("bench.mcap");
+    let bar = progress::bar(0, "bench annotate: simulate", "frame sets", args.json);
+    let report = simulate(&config, &recording, &|p| {
+        bar.set_length(p.total);
+        bar.set_position(p.done);
+    })?;
+    bar.finish_and_clear();
+    let take = pokenet_capture::Take::open(&report.recording)?;
+    let rig = take.rig().clone();
+    let object_file = std::fs::read_dir(dir.path())?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().ends_with(".object.yaml"))
+        .context("the take's object description")?;
+    let object = pokenet_capture::ObjectDescription::load(&object_file)?;
+    let start = Instant::now();
+    let sets = pokenet_annotate::detect_only(&take, &rig, &object)?;
+    let detect_s = start.elapsed().as_secs_f64();
+    let start = Instant::now();
+    let labelled = pokenet_annotate::annotate_take(
+        &report.recording,
+        None,
+        &rig,
+        &object_file,
+        &object,
+        &pokenet_annotate::AnnotateOptions::default(),
+        &|_, _| {},
+    );
+    let annotate_s = start.elapsed().as_secs_f64();
+    labelled.context("annotating the benchmark take")?;
+    let cameras = rig
+        .cameras
+        .iter()
+        .filter(|c| c.kind == pokenet_geom::StreamKind::Color)
+        .count();
+    let b = AnnotateBench {
+        frame_sets: sets,
+        cameras,
+        detect_sets_per_s: sets as f64 / detect_s,
+        annotate_sets_per_s: sets as f64 / annotate_s,
+        ratio_to_detection: detect_s / annotate_s,
+        real_time_factor_at_30fps: sets as f64 / annotate_s / 30.0,
+    };
+    if args.json {
+        print_json(&b)?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut text = format!(
+        "annotation, {} CPUs, {} frame sets of {cameras} × {}×{} mono8 at 30 fps ({category})\n",
+        std::thread::available_parallelism().map_or(1, usize::from),
+        b.frame_sets,
+        config.rig.color_size[0],
+        config.rig.color_size[1]
+    );
+    text += &table(
+        &["RUN", "SETS/S", "VS_DETECTION", "REAL_TIME_X", "GOAL"],
+        vec![
+            vec![
+                "detectMarkers only (decode + detect)".into(),
+                format!("{:.1}", b.detect_sets_per_s),
+                "1.00".into(),
+                format!("{:.2}", b.detect_sets_per_s / 30.0),
+                String::new(),
+            ],
+            vec![
+                "annotate take (tracking + fit + labels)".into(),
+                format!("{:.1}", b.annotate_sets_per_s),
+                format!("{:.2}", b.ratio_to_detection),
+                format!("{:.2}", b.real_time_factor_at_30fps),
+                if b.ratio_to_detection >= 0.9 && b.real_time_factor_at_30fps >= 2.0 {
+                    "yes".into()
+                } else {
+                    "no".into()
+                },
+            ],
+        ],
+        &[1, 2, 3],
+    );
+    text += "GOAL: at least 0.9x raw detection and 2x real time for 2 cameras at 30 fps.\n";
+    print_text(&text)?;
+    Ok(ExitCode::SUCCESS)
 }
 
 fn sim(args: &SimArgs) -> anyhow::Result<ExitCode> {
