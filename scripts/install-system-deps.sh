@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Installs the system packages the workspace builds against (Debian 12 / bookworm):
 # OpenCV 4.6 with the contrib modules (aruco) and clang/libclang for the opencv crate's binding
-# generator; OpenBLAS (serial) as the system BLAS/LAPACK, which OpenCV's calibrateCamera and
-# stereoCalibrate use: Debian's default reference BLAS makes a calibration about 5x slower.
+# generator. (OpenBLAS as the system BLAS/LAPACK makes calibrateCamera about 5x faster, but its
+# dbdsqr hung once in a calibration test here, so Debian's reference BLAS/LAPACK stay.)
 # Used by README.md and .ci/run; safe to run again (apt skips what is installed).
 set -euo pipefail
 
@@ -13,7 +13,6 @@ packages=(
   libopencv-dev
   libopencv-contrib-dev
   pkg-config
-  libopenblas0-serial
 )
 
 missing=()

@@ -373,10 +373,15 @@ fn bad_inputs_are_refused_with_clear_errors() {
     );
     assert!(check_recording(&take, &dup).is_err());
 
-    // The base never seen: in this take the cameras see only the door's markers.
+    // The base never seen: a description whose base markers are none that the take shows.
     let blind_recording = virtual_take(dir.path(), Category::Microwave, 3, 10.0, 0.5);
     let blind_take = Take::open(&blind_recording).unwrap();
-    let blind = description_of(&blind_recording);
+    let mut blind = description_of(&blind_recording);
+    let missing = unused_id(&blind);
+    blind.links[0].markers = vec![MarkerSpec {
+        id: missing,
+        side_m: blind.links[0].markers[0].side_m,
+    }];
     let err = track_take(&blind_take, blind_take.rig(), &blind, &options, &|_, _| {}).unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, AnnotateError::BaseNeverSeen { .. }), "{msg}");

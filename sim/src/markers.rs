@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::SimError;
 use crate::mesh::{Material, Mesh, Texture};
-use crate::object::{ArticulatedObject, MarkerPlacement};
+use crate::object::{ArticulatedObject, MarkerPlacement, StickerFace};
 
 /// How markers are stuck on objects.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -74,12 +74,24 @@ pub fn place_markers(
         let mut placed: Vec<(nalgebra::Point3<f64>, f64)> = Vec::new();
         let mut per_face = vec![0usize; faces.len()];
         let mut attempts = 0;
+        // Staff put a link's first marker where the cameras in front of the object see it: on a
+        // face looking forward (−y) when the link has one.
+        let front = |f: &StickerFace| f.normal().y < -0.7;
+        let has_front = faces.iter().any(front);
         while placed.len() < wanted && attempts < 400 {
             attempts += 1;
+            let front_only =
+                has_front && !faces.iter().zip(&per_face).any(|(f, n)| front(f) && *n > 0);
             let weights: Vec<f64> = faces
                 .iter()
                 .zip(&per_face)
-                .map(|(f, n)| f.weight / (1.0 + 2.0 * *n as f64))
+                .map(|(f, n)| {
+                    if front_only && !front(f) {
+                        0.0
+                    } else {
+                        f.weight / (1.0 + 2.0 * *n as f64)
+                    }
+                })
                 .collect();
             let mut pick = rng.random_range(0.0..weights.iter().sum::<f64>());
             let face_index = weights
