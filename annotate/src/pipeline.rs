@@ -213,18 +213,7 @@ pub fn annotate_take(
         return Err(bad("no frame sets to annotate".into()));
     }
     let base = 0;
-    if tracking.links[base].frames_seen == 0 {
-        return Err(bad(format!(
-            "the base link {:?} is never seen (markers {}): without it no joint can be measured",
-            tracking.links[base].name,
-            object.links[base]
-                .markers
-                .iter()
-                .map(|m| m.id.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        )));
-    }
+    // `track_take` refuses a take whose base is never seen (`BaseNeverSeen`).
     let mut warnings = tracking.warnings.clone();
     // Each movable link on the base first; then on another movable link when that explains its
     // motion much better (a rack riding on a door).
