@@ -31,8 +31,8 @@ else
   "${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}"
 fi
 
-# Python packages of the tests (the official MCAP reader, numpy), for the user running the tests.
-if ! python3 -c "import mcap, mcap_protobuf, numpy" 2>/dev/null; then
+# Python packages of the tests (the official MCAP reader, numpy, safetensors), for the user running the tests.
+if ! python3 -c "import mcap, mcap_protobuf, numpy, safetensors" 2>/dev/null; then
   echo "install-system-deps: installing Python test packages"
   requirements="$(dirname "$0")/../tests/python/requirements.txt"
   # Debian's own Python refuses user installs without the flag (PEP 668); others take them.

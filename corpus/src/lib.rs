@@ -18,6 +18,35 @@
 //! # Ok::<(), pokenet_corpus::CorpusError>(())
 //! ```
 //!
+//! # Pipeline ([`pack_take`])
+//! 1. **Labels** ([`load_labels`]): `labels.json` of `pokenet annotate`, schema and version
+//!    checked first; states missing where a link was unseen are filled by linear interpolation
+//!    between known states ([`filled_states`], counted in `labels.interpolated_states`).
+//! 2. **Frames** ([`sample_frames`]): from [`LEAD_NS`] before the first operation to
+//!    [`LEAD_NS`] after the last, the first clip frame at or before the window, the last at or
+//!    after it (every operation inside the clip), `T − 2` evenly spaced between. No randomness.
+//! 3. **Back-projection** ([`DepthRays`]): the depth stream's recorded calibration; every
+//!    pixel's undistorted ray from `pokenet_geom`'s Brown–Conrady inverse, once per take;
+//!    readings outside `[min_depth_m, max_depth_m)` (5 m, as the official loader) dropped.
+//! 4. **Crop** ([`CropRegion`]): a ball around the labelled joint anchors with the object's
+//!    diagonal (`size_m` of the object description) plus the margin as radius; RANSAC planes of
+//!    the first frame classified as the room's (the support facing up with the object on it, or
+//!    a wall with the object at least the margin in front; wider than the object could be or
+//!    with nothing seen behind them) and removed with everything behind them, with a band that
+//!    grows with the depth noise (σ ∝ z², measured on the plane); a wall the object is set into
+//!    keeps the object's width × height; isolated points removed (voxel neighbourhood count);
+//!    connected clusters at a seed or on the first frame's object voxels kept, and clusters of
+//!    some size whose centre is inside the object's box plus the margin (the hand and arm).
+//! 5. **Points** ([`sample_points`]): N per frame, uniform without replacement (every point
+//!    once and repeats when fewer), `ChaCha8` seeded by SHA-256 of the seed, clip id and frame.
+//! 6. **Labels in the clip frame**: axes and anchors as labelled (the labels are in the depth
+//!    camera's frame), states minus the first clip frame's, range over the clip's span, onset =
+//!    the first clip frame at or after the joint's first operation, rows in operation order.
+//!
+//! Virtual-lab takes (a `TAKE.truth.json` beside them) are checked against the renderer's
+//! per-pixel labels ([`check_against_truth`], [`crop_quality`]): the clip's metadata gets the
+//! crop's precision and recall and the labels' errors, the manifest and card their summary.
+//!
 //! # Conventions
 //! - **Clip frame** = the depth camera's optical frame at the take's calibration (`OpenCV`: x
 //!   right, y down, z forward), metres, not normalised. Points, axes and anchors are all in it.
@@ -28,23 +57,46 @@
 //! - **Tensors** are frame-major (`[T, N, 3]`, `[T, J]`), little-endian `f32`/`i64`.
 
 mod clip;
+mod cloud;
+mod crop;
 mod error;
+mod export;
 mod files;
+mod labels;
 mod manifest;
 mod options;
+mod pack;
+mod release;
+mod sample;
 mod split;
+mod stats;
+mod truth;
+mod verify;
 
 pub use clip::{
     CLIP_FORMAT, CLIP_FORMAT_VERSION, CLIP_TENSORS, Clip, ClipJoint, ClipJointKind, ClipMeta,
 };
+pub use cloud::{DepthRays, Plane, Voxel};
+pub use crop::{CropCounts, CropRegion};
 pub use error::CorpusError;
+pub use export::{ExportReport, OfficialMeta, export_official, official_meta, pcd_bytes};
 pub use files::{sha256_file, sha256_hex, write_atomic};
+pub use labels::load_labels;
 pub use manifest::{
     CARD_FILE, CLIPS_DIR, CORPUS_FORMAT, CORPUS_FORMAT_VERSION, CategoryEntry, ClipEntry, Corpus,
     MANIFEST_FILE, Manifest, ObjectEntry, SUMS_FILE, SplitsInfo,
 };
 pub use options::{CropOptions, PackOptions};
+pub use pack::{ClipReport, FrameDetail, PackTiming, PackedTake, TakeSource, pack_take};
+pub use release::{
+    LabelError, QualitySummary, SETTINGS_KEY, clip_rel_path, dataset_card, entry_of,
+    quality_summary, settings_sha256, write_index,
+};
+pub use sample::{LEAD_NS, filled_states, sample_frames, sample_points};
 pub use split::{SPLIT_UNSEEN, SplitOptions};
+pub use stats::{CategoryStats, Stats, stats};
+pub use truth::{CropQuality, check_against_truth, crop_quality, labels_from_truth};
+pub use verify::{Problem, VerifyReport, verify};
 
 /// The program name and version written into clips and manifests.
 pub const SOFTWARE: &str = concat!("pokenet ", env!("CARGO_PKG_VERSION"));

@@ -113,6 +113,8 @@ pub struct Manifest {
     pub splits: SplitsInfo,
     /// How clips were made (crop and sampling settings).
     pub pack: crate::PackOptions,
+    /// Measured quality against the virtual lab's truth, where takes had it.
+    pub quality: crate::QualitySummary,
     /// Clips, sorted by id.
     pub clips: Vec<ClipEntry>,
 }
@@ -125,6 +127,7 @@ impl Manifest {
         pack: &crate::PackOptions,
         splits: &crate::SplitOptions,
         licence: &str,
+        quality: crate::QualitySummary,
     ) -> Self {
         clips.sort_by(|a, b| a.id.cmp(&b.id));
         let mut objects: BTreeMap<String, ObjectEntry> = BTreeMap::new();
@@ -173,6 +176,7 @@ impl Manifest {
                 objects: split_objects,
             },
             pack: pack.clone(),
+            quality,
             clips,
         }
     }

@@ -63,7 +63,7 @@ pub use sensor::{
 };
 pub use take::{
     CaptureConfig, FrameSink, LightingConfig, Progress, SimConfig, SimReport, StageTiming, Subject,
-    build_object, object_description, simulate, simulate_into, truth_path,
+    build_object, object_description, object_scene, simulate, simulate_into, truth_path,
 };
 pub use truth::{
     BoardTruth, GroundTruth, JointTruth, MarkerTruth, ObjectTruth, OperationTruth, Sample,

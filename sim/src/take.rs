@@ -521,6 +521,42 @@ pub enum FrameSink {
     Discard,
 }
 
+/// The object, room, hand and demonstration of an object take, drawn from the take's random
+/// stream in the order [`simulate`] draws them.
+fn scene_of(
+    config: &SimConfig,
+    category: Category,
+    rng: &mut ChaCha8Rng,
+) -> Result<(SceneModel, MotionScript), SimError> {
+    let object = build_object(category, config.object_seed(), &config.markers)?;
+    let dictionary = ArucoDictionary::from_name(&config.markers.dictionary)?;
+    let stickers = sticker_meshes(&object, &dictionary)?;
+    let environment = Environment::around(&object, rng);
+    let hand = config.hand.then(|| HandModel::random(&object, rng));
+    let script = MotionScript::generate(&object, &config.motion, rng);
+    Ok((
+        SceneModel {
+            object,
+            environment,
+            hand,
+            stickers,
+        },
+        script,
+    ))
+}
+
+/// The scene and demonstration of an object take, rebuilt from its settings (the truth
+/// sidecar's `config`) exactly as [`simulate`] built them: with
+/// [`SceneModel::state_at`] and a [`CameraRenderer`](crate::CameraRenderer) it gives the
+/// renderer's per-pixel labels of any frame, for checks against the truth.
+pub fn object_scene(config: &SimConfig) -> Result<(SceneModel, MotionScript), SimError> {
+    let Subject::Object { category, .. } = &config.subject else {
+        return Err(SimError::InvalidConfig("not an object take".into()));
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    scene_of(config, *category, &mut rng)
+}
+
 /// Simulates one take and writes `recording`, `recording.truth.json` and the description file.
 pub fn simulate(
     config: &SimConfig,
@@ -560,15 +596,10 @@ pub fn simulate_into(
     // The subject and its motion.
     let (scene_model, script, board_motion, description_path, session) = match &config.subject {
         Subject::Object { category, .. } => {
-            let object_seed = config.object_seed();
-            let object = build_object(*category, object_seed, &config.markers)?;
+            let (model, script) = scene_of(config, *category, &mut rng)?;
+            let object = &model.object;
             let id = object.object_id();
-            let dictionary = ArucoDictionary::from_name(&config.markers.dictionary)?;
-            let stickers = sticker_meshes(&object, &dictionary)?;
-            let environment = Environment::around(&object, &mut rng);
-            let hand = config.hand.then(|| HandModel::random(&object, &mut rng));
-            let script = MotionScript::generate(&object, &config.motion, &mut rng);
-            let description = object_description(&object, &config.markers.dictionary);
+            let description = object_description(object, &config.markers.dictionary);
             let description_path = dir.join(format!("{id}.object.yaml"));
             description.save(&description_path)?;
             let mut session = SessionMetadata::new(
@@ -579,12 +610,6 @@ pub fn simulate_into(
                 config.rig.rig_id.clone(),
             );
             session.marker_layout = format!("{}.object.yaml", description.object_id);
-            let model = SceneModel {
-                object,
-                environment,
-                hand,
-                stickers,
-            };
             (Some(model), Some(script), None, description_path, session)
         }
         Subject::Board { board } => {

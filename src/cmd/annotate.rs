@@ -357,7 +357,7 @@ fn take(args: &TakeArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// `I/N`.
-fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
+pub(crate) fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
     let (i, n) = text
         .split_once('/')
         .with_context(|| format!("--shard {text:?}: expected I/N"))?;

@@ -22,6 +22,9 @@ pub enum Bench {
     /// Annotation throughput (tracking and joint fitting) on a virtual-lab take at 30 fps, next to
     /// raw marker detection on the same frames.
     Annotate(AnnotateArgs),
+    /// Corpus packing throughput: clips per second (T = 12, N = 4096) from a virtual-lab take at
+    /// 30 fps, on one thread and on all, and where the time goes.
+    Corpus(super::corpus::BenchArgs),
 }
 
 /// Options of `pokenet bench annotate`.
@@ -116,6 +119,7 @@ pub fn run(bench: &Bench) -> anyhow::Result<ExitCode> {
         Bench::Sim(args) => sim(args),
         Bench::Capture(args) => capture(args),
         Bench::Annotate(args) => annotate(args),
+        Bench::Corpus(args) => super::corpus::bench(args),
     }
 }
 

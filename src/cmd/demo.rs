@@ -1,7 +1,8 @@
 //! `pokenet demo`: the whole pipeline on the virtual lab, as far as it exists today: film a
 //! calibration board and calibrate the rig from it (checked against the lab's truth), then record
 //! a few takes of different objects with the same rig, inspect them, label them (marker
-//! tracking and joint fitting) and compare the labels with the truth.
+//! tracking and joint fitting), compare the labels with the truth, and pack the labelled takes
+//! into a corpus (checked against the renderer's truth and verified).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -99,6 +100,7 @@ struct Summary {
     calibration: CalibrationSummary,
     takes: Vec<TakeSummary>,
     annotation: Vec<AnnotationSummary>,
+    corpus: super::corpus::DemoCorpus,
 }
 
 /// One take's labels against the lab's truth (or why it has none).
@@ -405,11 +407,18 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         });
     }
     let annotation = annotate_takes(args, &summaries, &calibration.rig_file);
+    let corpus = super::corpus::demo_corpus(
+        &takes_dir,
+        &args.out.join("labels"),
+        &args.out.join("corpus"),
+        args.json,
+    )?;
     if args.json {
         print_json(&Summary {
             calibration,
             takes: summaries,
             annotation,
+            corpus,
         })?;
         return Ok(ExitCode::SUCCESS);
     }
@@ -466,6 +475,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     );
     println!();
     print_text(&annotation_text(&annotation, &args.out.join("labels")))?;
+    println!();
+    print_text(&super::corpus::demo_text(&corpus))?;
     println!(
         "next: `pokenet inspect {}` for the full report",
         summaries

@@ -11,6 +11,7 @@ mod annotate;
 mod bench;
 mod calib;
 mod capture;
+mod corpus;
 mod demo;
 mod inspect;
 mod sim;
@@ -33,6 +34,9 @@ pub enum Command {
     /// Record takes from cameras, list cameras, recover unfinished takes.
     #[command(subcommand)]
     Capture(capture::Capture),
+    /// The labelled corpus: pack annotated takes into clips, merge shards, verify, count, export.
+    #[command(subcommand)]
+    Corpus(corpus::CorpusCmd),
     /// Benchmarks that print a table of figures.
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -47,6 +51,7 @@ pub fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Annotate(annotate) => annotate::run(&annotate),
         Command::Calib(calib) => calib::run(&calib),
         Command::Capture(capture) => capture::run(&capture),
+        Command::Corpus(corpus) => corpus::run(&corpus),
         Command::Bench(bench) => bench::run(&bench),
     }
 }

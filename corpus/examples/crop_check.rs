@@ -1,0 +1,59 @@
+//! Packs every take of a folder in memory and prints its crop's precision and recall against
+//! the virtual lab's truth (what `pokenet corpus pack` reports, without writing a corpus).
+//!
+//! `cargo run --release -p pokenet-corpus --example crop_check -- TAKES LABELS`
+//! (`LABELS/<take stem>/labels.json`).
+
+use std::path::PathBuf;
+
+use pokenet_corpus::{
+    CropQuality, PackOptions, SplitOptions, TakeSource, check_against_truth, pack_take,
+};
+
+fn main() {
+    let args: Vec<PathBuf> = std::env::args_os().skip(1).map(PathBuf::from).collect();
+    let [takes, labels] = &args[..] else {
+        eprintln!("usage: crop_check TAKES LABELS");
+        std::process::exit(2);
+    };
+    let mut files: Vec<PathBuf> = std::fs::read_dir(takes)
+        .expect("the takes folder")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    let mut all = CropQuality::default();
+    for recording in files {
+        let stem = recording.file_stem().unwrap_or_default().to_owned();
+        let source = TakeSource {
+            labels: labels.join(&stem).join("labels.json"),
+            recording,
+        };
+        match pack_take(&source, &SplitOptions::default(), &PackOptions::default())
+            .and_then(|mut p| check_against_truth(&mut p, &source.labels).map(|q| (p, q)))
+        {
+            Ok((p, Some(q))) => {
+                all.add(&q);
+                let kept_min = p.report.counts.iter().map(|c| c.kept).min().unwrap_or(0);
+                println!(
+                    "{:28} precision {:5.1} %  recall {:5.1} %  hand {:6}  kept_min {kept_min:6}  planes {}  {:.2} s",
+                    stem.to_string_lossy(),
+                    q.precision() * 100.0,
+                    q.recall() * 100.0,
+                    q.kept_on_hand,
+                    p.report.planes,
+                    p.report.timing.total_s()
+                );
+            }
+            Ok((_, None)) => println!("{:28} no truth", stem.to_string_lossy()),
+            Err(e) => println!("{:28} FAILED {e}", stem.to_string_lossy()),
+        }
+    }
+    println!(
+        "all: precision {:.2} %  recall {:.2} %  ({} frames)",
+        all.precision() * 100.0,
+        all.recall() * 100.0,
+        all.frames
+    );
+}
