@@ -64,6 +64,7 @@
 //! - **Determinism**: the sample consensus draws from `ChaCha8` seeded by
 //!   [`FitOptions::seed`]; the same track and options give the same fit.
 
+mod edges;
 mod error;
 mod eval;
 mod fit;
@@ -76,6 +77,7 @@ mod qa;
 mod track;
 mod tracking;
 
+pub use edges::CameraResponse;
 pub use error::AnnotateError;
 pub use eval::{JointEval, TakeEval, evaluate};
 pub use fit::{CandidateFit, FitOptions, JointAxis, JointFit, fit_joint};

@@ -21,7 +21,7 @@ use crate::{
 
 /// How a take is annotated.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct AnnotateOptions {
     /// Marker tracking.
     pub track: TrackOptions,

@@ -13,7 +13,8 @@
 //!    Markers whose shortest side is under [`TrackOptions::min_marker_px`] are dropped.
 //! 2. **Planar solutions**: per detected marker both poses of `solvePnPGeneric` with
 //!    `SOLVEPNP_IPPE_SQUARE` (through the camera's lens model), with their reprojection errors.
-//! 3. **Constellation** per link: for every pair of markers seen in the same image, the relative
+//! 3. **Constellation** per link: for every pair of markers seen in the same image (or by the
+//!    two cameras within 40 ms, through the rig calibration), the relative
 //!    pose of every combination of their planar solutions; the true one is the one that stays
 //!    the same from frame to frame, found by consensus (the hypothesis most co-observations
 //!    agree with within 5° and 3 cm), then averaged over its inliers. Markers are chained to the
@@ -70,6 +71,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::AnnotateError;
+use crate::edges::{CameraResponse, EdgeRefiner, Grey};
 
 /// Settings of [`track_take`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,6 +86,14 @@ pub struct TrackOptions {
     /// The stream whose frame the poses are in and whose frames drive the frame sets
     /// (default: the rig's first depth stream, else its first colour stream).
     pub reference: Option<String>,
+    /// Re-measure every marker's corners from its four edges (see the `edges` module: unbiased
+    /// under blur, unlike `OpenCV`'s corner refinement; on bright virtual-lab markers the mean
+    /// corner error drops from ~0.7 px to ~0.1 px). Off by default for now: dim markers fail
+    /// its checks and keep `OpenCV`'s corners, and where few such views are fused across the
+    /// cameras their inset can no longer be estimated, which made single dim markers worse.
+    pub edge_refinement: bool,
+    /// The colour cameras' transfer function, which the edge refinement undoes.
+    pub camera_response: CameraResponse,
 }
 
 impl Default for TrackOptions {
@@ -92,6 +102,8 @@ impl Default for TrackOptions {
             min_marker_px: 12.0,
             max_reprojection_px: 2.0,
             reference: None,
+            edge_refinement: false,
+            camera_response: CameraResponse::Srgb,
         }
     }
 }
@@ -105,9 +117,11 @@ pub struct Tracking {
     pub frames: Vec<TrackedFrame>,
     /// The links, in the description's order (base first).
     pub links: Vec<LinkTracking>,
-    /// Per colour camera, the estimated inset of detected marker edges, pixels (positive: the
-    /// detector sees squares smaller than they are); corners were moved out by it. Estimated
-    /// from the views of links seen by two cameras at once; 0 where there are none.
+    /// Per colour camera, the estimated inset of `OpenCV`'s marker corners, pixels (positive:
+    /// the detector sees squares smaller than they are), from the views of links seen by two
+    /// cameras at once; 0 where there are none. The corners of views the edge refinement
+    /// could not measure ([`TrackOptions::edge_refinement`]) were moved out by it; refined
+    /// corners carry no inset and are left alone.
     pub corner_inset_px: BTreeMap<String, f64>,
     /// What the caller should know (markers left out, unknown ids, a link never seen, a
     /// truncated take).
@@ -167,6 +181,8 @@ pub struct RecordingCheck {
 struct Detected {
     id: u32,
     corners_px: [Point2<f64>; 4],
+    /// Whether the corners were re-measured from the edges (else they are `OpenCV`'s).
+    refined: bool,
 }
 
 /// What one colour camera showed in one frame set.
@@ -192,10 +208,22 @@ fn cv(action: &'static str) -> impl Fn(opencv::Error) -> AnnotateError {
 struct MarkerDetector {
     dictionary: Ptr<opencv::aruco::Dictionary>,
     params: Ptr<opencv::aruco::DetectorParameters>,
+    /// Re-measures corners from the edges; `None` keeps `OpenCV`'s.
+    edges: Option<EdgeRefiner>,
+}
+
+/// How [`detect_take`] refines corners.
+#[derive(Debug, Clone, Copy)]
+struct Refinement {
+    edges: bool,
+    response: CameraResponse,
 }
 
 impl MarkerDetector {
-    fn new(dictionary: ArucoDictionary) -> Result<Self, AnnotateError> {
+    fn new(dictionary: ArucoDictionary, refinement: Refinement) -> Result<Self, AnnotateError> {
+        let edges = refinement
+            .edges
+            .then(|| EdgeRefiner::new(refinement.response, dictionary.marker_bits));
         let dictionary = opencv::aruco::get_predefined_dictionary_i32(dictionary.opencv_id)
             .map_err(cv("loading the marker dictionary"))?;
         let mut params = opencv::aruco::DetectorParameters::create()
@@ -204,10 +232,20 @@ impl MarkerDetector {
         // A 7×7 window: OpenCV's default (half-size 5) reaches past the black border of markers
         // smaller than ~36 px and biases their corners inwards.
         params.set_corner_refinement_win_size(3);
-        Ok(Self { dictionary, params })
+        Ok(Self {
+            dictionary,
+            params,
+            edges,
+        })
     }
 
-    fn detect(&self, image: &FrameImage) -> Result<Vec<Detected>, AnnotateError> {
+    /// The markers in `image`; `intrinsics` (the camera's, when known) lets the edge
+    /// refinement fit straight lines in undistorted coordinates.
+    fn detect(
+        &self,
+        image: &FrameImage,
+        intrinsics: Option<&CameraIntrinsics>,
+    ) -> Result<Vec<Detected>, AnnotateError> {
         let (width, height) = image.size();
         let luma;
         let grey: &[u8] = match image {
@@ -247,7 +285,23 @@ impl MarkerDetector {
             for (k, p) in c.iter().enumerate() {
                 corners_px[k] = Point2::new(f64::from(p.x), f64::from(p.y));
             }
-            out.push(Detected { id, corners_px });
+            let mut refined = false;
+            if let Some(edges) = &self.edges {
+                let grey = Grey {
+                    data: grey,
+                    width: width as usize,
+                    height: height as usize,
+                };
+                if let Some(r) = edges.refine(grey, &corners_px, intrinsics) {
+                    corners_px = r;
+                    refined = true;
+                }
+            }
+            out.push(Detected {
+                id,
+                corners_px,
+                refined,
+            });
         }
         Ok(out)
     }
@@ -256,11 +310,14 @@ impl MarkerDetector {
 /// Detects markers in every frame set of `take` (colour streams `streams`), in parallel;
 /// calls `progress` on the caller's thread. Returns the sets in order and a warning when the
 /// take ends early.
+/// `intrinsics` has one entry per stream (`None` where the lens is unknown).
 fn detect_take(
     take: &Take,
     reference: Option<&str>,
     streams: &[String],
+    intrinsics: &[Option<CameraIntrinsics>],
     dictionary: ArucoDictionary,
+    refinement: Refinement,
     progress: &dyn Fn(usize, usize),
 ) -> Result<(Vec<SetDetections>, Option<String>), AnnotateError> {
     let sets = take.frame_sets(&SyncOptions {
@@ -269,7 +326,7 @@ fn detect_take(
     })?;
     let total = sets.plan().sets.len();
     // Fail here, not in every worker, when the detector cannot be made.
-    MarkerDetector::new(dictionary)?;
+    MarkerDetector::new(dictionary, refinement)?;
     progress(0, total);
     let (tx, rx) = mpsc::channel::<Result<SetDetections, AnnotateError>>();
     let mut results = Vec::with_capacity(total);
@@ -279,7 +336,7 @@ fn detect_take(
         scope.spawn(move || {
             sets.par_bridge()
                 .map_init(
-                    || MarkerDetector::new(dictionary),
+                    || MarkerDetector::new(dictionary, refinement),
                     |detector, set| -> Result<SetDetections, AnnotateError> {
                         let set = set?;
                         let detector = detector.as_ref().map_err(|e| AnnotateError::OpenCv {
@@ -287,12 +344,15 @@ fn detect_take(
                             source: opencv::Error::new(opencv::core::StsError, e.to_string()),
                         })?;
                         let mut cameras = Vec::with_capacity(streams.len());
-                        for name in streams {
+                        for (s, name) in streams.iter().enumerate() {
                             cameras.push(match set.frames.get(name) {
                                 Some(frame) if frame.kind == StreamKind::Color => {
                                     Some(CameraView {
                                         timestamp_ns: frame.timestamp_ns,
-                                        markers: detector.detect(&frame.image)?,
+                                        markers: detector.detect(
+                                            &frame.image,
+                                            intrinsics.get(s).and_then(Option::as_ref),
+                                        )?,
                                     })
                                 }
                                 _ => None,
@@ -680,6 +740,8 @@ struct Observation {
     /// This view's time minus the frame set's reference time, seconds.
     offset_s: f64,
     corners_px: [Point2<f64>; 4],
+    /// Whether the corners were re-measured from the edges (they carry no inset).
+    refined: bool,
     /// `camera_from_marker`, lower reprojection error first.
     solutions: Vec<(Isometry3<f64>, f64)>,
 }
@@ -710,11 +772,20 @@ struct LinkResult {
     warnings: Vec<String>,
 }
 
-/// Consensus of candidate relative poses: per co-observation a few candidates, one of which is
-/// the constant truth. Returns the inlier mean and the number of co-observations that agree.
-fn consensus(samples: &[Vec<Isometry3<f64>>]) -> Option<(Isometry3<f64>, usize)> {
+/// Consensus of candidate relative poses: per co-observation a few candidates with their
+/// reprojection cost (px), one of which is the constant truth. A hypothesis scores every
+/// co-observation with its nearest agreeing candidate's cost, or a penalty where none agrees;
+/// the lowest total wins. Moving markers settle it by agreement alone (the wrong combinations
+/// drift from frame to frame); for a still link seen by one camera every combination agrees
+/// with itself and the summed cost decides, which with edge-refined corners favours the true
+/// planar solutions. Where a distinct hypothesis scores almost as well, the data cannot tell
+/// them apart (a still pair of small markers in one camera: each marker's two planar
+/// solutions reproduce its corners equally well) and the result says so.
+fn consensus(samples: &[Vec<Candidate>]) -> Option<Consensus> {
     const MAX_ANGLE_RAD: f64 = 5.0 * std::f64::consts::PI / 180.0;
     const MAX_DIST_M: f64 = 0.03;
+    /// Cost of a co-observation no candidate of which agrees, px.
+    const MISS_PX: f64 = 8.0;
     let close = |a: &Isometry3<f64>, b: &Isometry3<f64>, scale: f64| {
         let (angle, dist) = pose_distance(a, b);
         angle < MAX_ANGLE_RAD * scale && dist < MAX_DIST_M * scale
@@ -725,30 +796,51 @@ fn consensus(samples: &[Vec<Isometry3<f64>>]) -> Option<(Isometry3<f64>, usize)>
             .filter_map(|cands| {
                 cands
                     .iter()
-                    .filter(|c| close(c, h, scale))
+                    .filter(|c| close(&c.0, h, scale))
                     .min_by(|a, b| {
-                        let da = pose_distance(a, h);
-                        let db = pose_distance(b, h);
+                        let da = pose_distance(&a.0, h);
+                        let db = pose_distance(&b.0, h);
                         (da.0 + da.1).total_cmp(&(db.0 + db.1))
                     })
-                    .copied()
+                    .map(|c| c.0)
             })
             .collect()
     };
     let step = (samples.len() / 60).max(1);
-    let mut best: Option<(Isometry3<f64>, usize)> = None;
+    let mut best: Option<(Isometry3<f64>, f64)> = None;
+    let mut scored: Vec<(Isometry3<f64>, f64)> = Vec::new();
     for cands in samples.iter().step_by(step) {
-        for h in cands {
-            let support = samples
+        for (h, _) in cands {
+            let score: f64 = samples
                 .iter()
-                .filter(|c| c.iter().any(|x| close(x, h, 1.0)))
-                .count();
-            if best.is_none_or(|(_, s)| support > s) {
-                best = Some((*h, support));
+                .map(|c| {
+                    c.iter()
+                        .filter(|x| close(&x.0, h, 1.0))
+                        .map(|x| x.1)
+                        .fold(MISS_PX, f64::min)
+                })
+                .sum();
+            scored.push((*h, score));
+            if best.is_none_or(|(_, s)| score < s) {
+                best = Some((*h, score));
             }
         }
     }
-    let (mut h, _) = best?;
+    let (mut h, best_score) = best?;
+    // A distinct hypothesis (beyond twice the agreement tolerance) that agrees with almost as
+    // many co-observations, or scores within 0.05 px per co-observation of the best.
+    let agreeing = |x: &Isometry3<f64>| {
+        samples
+            .iter()
+            .filter(|c| c.iter().any(|y| close(&y.0, x, 1.0)))
+            .count()
+    };
+    let best_support = agreeing(&h);
+    let ambiguous = scored.iter().any(|(x, score)| {
+        !close(x, &h, 2.0)
+            && (*score - best_score < 0.05 * samples.len() as f64
+                || agreeing(x) * 5 >= best_support * 4)
+    });
     for scale in [1.0, 0.5] {
         let set = inliers(&h, scale);
         if set.is_empty() {
@@ -756,9 +848,32 @@ fn consensus(samples: &[Vec<Isometry3<f64>>]) -> Option<(Isometry3<f64>, usize)>
         }
         h = mean_pose(&set)?;
     }
-    let support = inliers(&h, 0.5).len();
-    Some((h, support))
+    let support = inliers(&h, 1.0).len();
+    Some(Consensus {
+        a_from_b: h,
+        support,
+        ambiguous,
+    })
 }
+
+/// A candidate relative pose `a_from_b` with its reprojection cost, px.
+type Candidate = (Isometry3<f64>, f64);
+
+/// The result of [`consensus`].
+struct Consensus {
+    /// The inlier mean.
+    a_from_b: Isometry3<f64>,
+    /// Co-observations that agree with it.
+    support: usize,
+    /// Whether a distinct relative pose explains the co-observations about as well.
+    ambiguous: bool,
+}
+
+/// Views of two markers by different cameras further apart in time than this are not paired
+/// for the constellation, seconds (the cameras are not synchronised; within a frame period's
+/// few tens of milliseconds a moving link moves little, the consensus tolerates it and the
+/// refinement compensates for it).
+const MAX_CROSS_CAMERA_OFFSET_S: f64 = 0.04;
 
 /// The initial constellation: `anchor_from_marker` for the markers tied to the anchor.
 fn initial_constellation(
@@ -767,21 +882,31 @@ fn initial_constellation(
     let mut warnings = Vec::new();
     let mut views: BTreeMap<u32, usize> = BTreeMap::new();
     // (a, b) with a < b → per co-observation the candidate a_from_b.
-    let mut pairs: BTreeMap<(u32, u32), Vec<Vec<Isometry3<f64>>>> = BTreeMap::new();
+    let mut pairs: BTreeMap<(u32, u32), Vec<Vec<Candidate>>> = BTreeMap::new();
     for obs in &input.frames {
         for o in obs {
             *views.entry(o.marker).or_default() += 1;
         }
         for (i, a) in obs.iter().enumerate() {
             for b in &obs[i + 1..] {
-                if a.camera != b.camera || a.marker == b.marker {
+                // Two markers in one image, or in the two cameras' images of (nearly) one
+                // instant: the rig's calibration ties them together, so markers that no single
+                // camera sees together (one on a lid's front, one on its top) are still placed.
+                if a.marker == b.marker
+                    || (a.camera != b.camera
+                        && (a.offset_s - b.offset_s).abs() > MAX_CROSS_CAMERA_OFFSET_S)
+                {
                     continue;
                 }
                 let (a, b) = if a.marker < b.marker { (a, b) } else { (b, a) };
+                let rig_from_camera_a = input.cameras[a.camera].camera_from_rig.inverse();
+                let rig_from_camera_b = input.cameras[b.camera].camera_from_rig.inverse();
                 let mut cands = Vec::with_capacity(4);
-                for (ca, _) in &a.solutions {
-                    for (cb, _) in &b.solutions {
-                        cands.push(ca.inverse() * cb);
+                for (ca, ea) in &a.solutions {
+                    for (cb, eb) in &b.solutions {
+                        let a_from_b =
+                            (rig_from_camera_a * ca).inverse() * (rig_from_camera_b * cb);
+                        cands.push((a_from_b, ea + eb));
                     }
                 }
                 pairs.entry((a.marker, b.marker)).or_default().push(cands);
@@ -789,12 +914,16 @@ fn initial_constellation(
         }
     }
     let mut edges: BTreeMap<(u32, u32), (Isometry3<f64>, usize)> = BTreeMap::new();
+    let mut ambiguous: BTreeSet<(u32, u32)> = BTreeSet::new();
     for (key, samples) in &pairs {
-        if let Some((a_from_b, support)) = consensus(samples)
-            && support >= 3
-            && support * 10 >= samples.len() * 3
+        if let Some(c) = consensus(samples)
+            && c.support >= 3
+            && c.support * 10 >= samples.len() * 3
         {
-            edges.insert(*key, (a_from_b, support));
+            if c.ambiguous {
+                ambiguous.insert(*key);
+            }
+            edges.insert(*key, (c.a_from_b, c.support));
         }
     }
     // Connected groups of seen markers; keep the one with the most views.
@@ -853,21 +982,31 @@ fn initial_constellation(
     let mut placed: BTreeMap<u32, Isometry3<f64>> = BTreeMap::new();
     placed.insert(anchor, Isometry3::identity());
     loop {
-        let mut next: Option<(u32, Isometry3<f64>, usize)> = None;
+        // (marker to place, anchor_from_marker, support, the edge used)
+        type Step = (u32, Isometry3<f64>, usize, (u32, u32));
+        let mut next: Option<Step> = None;
         for (&(a, b), (a_from_b, support)) in &edges {
-            let (from, to, from_to) = match (placed.get(&a), placed.get(&b)) {
-                (Some(anchor_from_a), None) => (a, b, anchor_from_a * a_from_b),
-                (None, Some(anchor_from_b)) => (b, a, anchor_from_b * a_from_b.inverse()),
+            let (to, from_to) = match (placed.get(&a), placed.get(&b)) {
+                (Some(anchor_from_a), None) => (b, anchor_from_a * a_from_b),
+                (None, Some(anchor_from_b)) => (a, anchor_from_b * a_from_b.inverse()),
                 _ => continue,
             };
-            let _ = from;
-            if next.is_none_or(|(_, _, s)| *support > s) {
-                next = Some((to, from_to, *support));
+            if next.is_none_or(|(_, _, s, _)| *support > s) {
+                next = Some((to, from_to, *support, (a, b)));
             }
         }
-        let Some((id, anchor_from_id, _)) = next else {
+        let Some((id, anchor_from_id, _, key)) = next else {
             break;
         };
+        if ambiguous.contains(&key) {
+            warnings.push(format!(
+                "link {:?}: the views of markers {} and {} fit two relative poses about equally \
+                 well (small markers seen still or sliding without turning, whose planar \
+                 solutions both explain their corners); the link's orientation may be off by a \
+                 planar flip. Joints relative to a still link are unaffected",
+                input.name, key.0, key.1
+            ));
+        }
         placed.insert(id, anchor_from_id);
     }
     for &id in &seen {
@@ -1006,7 +1145,7 @@ fn pose_pass(
                     .collect();
                 if cameras_kept.len() >= 2 {
                     for ((t, &i), kept) in terms.iter().zip(&index).zip(&fit.kept) {
-                        if *kept {
+                        if *kept && !observations[i].refined {
                             inset[observations[i].camera].add(t, &fit.x);
                         }
                     }
@@ -1182,6 +1321,7 @@ const ROUNDS: usize = 4;
 fn track_link(input: &LinkInput<'_>) -> LinkResult {
     let n = input.frames.len();
     let (mut constellation, anchor, mut warnings) = initial_constellation(input);
+
     let Some(anchor) = anchor else {
         return LinkResult {
             rig_from_link: vec![None; n],
@@ -1391,8 +1531,26 @@ pub fn detect_only(
         .filter(|c| c.kind == StreamKind::Color)
         .map(|c| c.name.clone())
         .collect();
+    let intrinsics: Vec<Option<CameraIntrinsics>> = rig
+        .cameras
+        .iter()
+        .filter(|c| c.kind == StreamKind::Color)
+        .map(|c| Some(c.intrinsics))
+        .collect();
     let reference = rig.cameras.first().map(|c| c.name.clone());
-    let (sets, _) = detect_take(take, reference.as_deref(), &streams, dictionary, &|_, _| {})?;
+    let refinement = Refinement {
+        edges: false,
+        response: CameraResponse::Srgb,
+    };
+    let (sets, _) = detect_take(
+        take,
+        reference.as_deref(),
+        &streams,
+        &intrinsics,
+        dictionary,
+        refinement,
+        &|_, _| {},
+    )?;
     Ok(sets.len())
 }
 
@@ -1434,8 +1592,21 @@ pub fn track_take(
         .camera_from_rig
         .isometry();
     let stream_names: Vec<String> = cameras.iter().map(|c| c.name.clone()).collect();
-    let (sets, truncated) =
-        detect_take(take, Some(&reference), &stream_names, dictionary, progress)?;
+    let intrinsics: Vec<Option<CameraIntrinsics>> =
+        cameras.iter().map(|c| Some(c.intrinsics)).collect();
+    let refinement = Refinement {
+        edges: options.edge_refinement,
+        response: options.camera_response,
+    };
+    let (sets, truncated) = detect_take(
+        take,
+        Some(&reference),
+        &stream_names,
+        &intrinsics,
+        dictionary,
+        refinement,
+        progress,
+    )?;
     let mut warnings: Vec<String> = truncated.into_iter().collect();
 
     // Visibility and unknown ids.
@@ -1629,7 +1800,7 @@ fn link_observations(
                     continue;
                 }
                 let mut corners_px = d.corners_px;
-                if inset_px[c] != 0.0 {
+                if inset_px[c] != 0.0 && !d.refined {
                     let outward = corner_outward(&d.corners_px);
                     for (p, o) in corners_px.iter_mut().zip(&outward) {
                         *p += o * inset_px[c];
@@ -1646,6 +1817,7 @@ fn link_observations(
                     offset_s: (i128::from(view.timestamp_ns) - i128::from(set.timestamp_ns)) as f64
                         * 1e-9,
                     corners_px,
+                    refined: d.refined,
                     solutions,
                 });
             }
@@ -1678,7 +1850,19 @@ pub fn check_recording(
         .filter(|s| s.kind == StreamKind::Color)
         .map(|s| s.name.clone())
         .collect();
-    let (sets, _) = detect_take(take, None, &streams, dictionary, &|_, _| {})?;
+    let refinement = Refinement {
+        edges: false,
+        response: CameraResponse::Srgb,
+    };
+    let (sets, _) = detect_take(
+        take,
+        None,
+        &streams,
+        &vec![None; streams.len()],
+        dictionary,
+        refinement,
+        &|_, _| {},
+    )?;
     let mut check = RecordingCheck::default();
     let mut seen_ids = BTreeSet::new();
     let mut link_frames = vec![0usize; object.links.len()];
@@ -1802,22 +1986,156 @@ mod tests {
             Translation3::new(0.2, 0.01, 0.0),
             UnitQuaternion::from_euler_angles(0.1, 0.0, 0.0),
         );
-        let samples: Vec<Vec<Isometry3<f64>>> = (0..20)
+        let samples: Vec<Vec<Candidate>> = (0..20)
             .map(|i| {
                 let wrong = Isometry3::from_parts(
                     Translation3::new(0.2, 0.01 * f64::from(i), 0.1),
                     UnitQuaternion::from_euler_angles(0.05 * f64::from(i), 0.3, 0.0),
                 );
                 if i % 2 == 0 {
-                    vec![wrong, truth]
+                    vec![(wrong, 0.1), (truth, 0.2)]
                 } else {
-                    vec![truth, wrong]
+                    vec![(truth, 0.2), (wrong, 0.1)]
                 }
             })
             .collect();
-        let (found, support) = consensus(&samples).unwrap();
-        assert_eq!(support, 20);
-        let (angle, dist) = pose_distance(&found, &truth);
+        let c = consensus(&samples).unwrap();
+        assert_eq!(c.support, 20);
+        assert!(!c.ambiguous);
+        let (angle, dist) = pose_distance(&c.a_from_b, &truth);
         assert!(angle < 1e-9 && dist < 1e-9);
+    }
+}
+
+/// Detected corners against the renderer's truth on virtual-lab frames.
+#[cfg(test)]
+mod corner_accuracy {
+    use super::*;
+    use pokenet_capture::ColorEncoding;
+    use pokenet_sim::{Category, GroundTruth, SimConfig, simulate, truth_path};
+
+    fn truth_dictionary(recording: &std::path::Path) -> String {
+        let truth = GroundTruth::load(&truth_path(recording)).unwrap();
+        let id = truth.object.unwrap().object_id;
+        ObjectDescription::load(recording.with_file_name(format!("{id}.object.yaml")))
+            .unwrap()
+            .dictionary
+    }
+
+    /// The marker views detected, and per view that the edges refined its id, shortest side and
+    /// mean corner error of `OpenCV`'s and of the refined corners.
+    fn corner_errors(category: Category, seed: u64) -> (usize, Vec<(u32, f64, f64, f64)>) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("take.mcap");
+        let mut config = SimConfig::object(category, seed);
+        config.capture.fps = 10.0;
+        config.capture.max_duration_s = 1.0;
+        config.capture.writer.color_encoding = ColorEncoding::Mono8;
+        simulate(&config, &path, &|_| {}).unwrap();
+        let truth = GroundTruth::load(&truth_path(&path)).unwrap();
+        let object = truth.object.as_ref().unwrap();
+        let take = Take::open(&path).unwrap();
+        let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
+        let plain = MarkerDetector::new(
+            dictionary,
+            Refinement {
+                edges: false,
+                response: CameraResponse::Srgb,
+            },
+        )
+        .unwrap();
+        let refiner = EdgeRefiner::new(CameraResponse::Srgb, dictionary.marker_bits);
+        let mut out = Vec::new();
+        let mut views = 0;
+        for set in take.frame_sets(&SyncOptions::default()).unwrap() {
+            let set = set.unwrap();
+            for frame in set.frames.values() {
+                if frame.kind != StreamKind::Color {
+                    continue;
+                }
+                let Some(sample) = truth.sample_at(frame.timestamp_ns) else {
+                    continue;
+                };
+                let cam = truth.rig.camera(&frame.stream).unwrap();
+                let camera_from_world = cam.camera_from_rig * truth.world_from_rig.inverse();
+                let FrameImage::Mono8 {
+                    data,
+                    width,
+                    height,
+                } = &frame.image
+                else {
+                    continue;
+                };
+                for d in plain.detect(&frame.image, None).unwrap() {
+                    let Some(m) = object.markers.iter().position(|m| m.id == d.id) else {
+                        continue;
+                    };
+                    let camera_from_marker = camera_from_world * sample.world_from_marker[m];
+                    let truth_px: Vec<Point2<f64>> =
+                        pokenet_sim::marker_corners(object.markers[m].side_m)
+                            .iter()
+                            .filter_map(|c| {
+                                cam.intrinsics
+                                    .project(&(camera_from_marker * Point3::from(*c)))
+                            })
+                            .collect();
+                    if truth_px.len() != 4 {
+                        continue;
+                    }
+                    views += 1;
+                    let grey = Grey {
+                        data,
+                        width: *width as usize,
+                        height: *height as usize,
+                    };
+                    let Some(refined) = refiner.refine(grey, &d.corners_px, Some(&cam.intrinsics))
+                    else {
+                        continue;
+                    };
+                    let mean = |c: &[Point2<f64>; 4]| {
+                        c.iter()
+                            .zip(&truth_px)
+                            .map(|(a, b)| (a - b).norm())
+                            .sum::<f64>()
+                            / 4.0
+                    };
+                    out.push((
+                        d.id,
+                        shortest_side_px(&d.corners_px),
+                        mean(&d.corners_px),
+                        mean(&refined),
+                    ));
+                }
+            }
+        }
+        (views, out)
+    }
+
+    #[test]
+    fn edge_refined_corners_beat_opencvs_on_rendered_markers() {
+        // Bright microwave and drawer markers are refined and gain several times; the dim
+        // dishwasher's mostly fail the edge checks and keep OpenCV's corners.
+        for (category, seed, min_refined) in [
+            (Category::Microwave, 11, 0.8),
+            (Category::DrawerCabinet, 4, 0.8),
+            (Category::Dishwasher, 5, 0.0),
+        ] {
+            let (views, errors) = corner_errors(category, seed);
+            let n = errors.len() as f64;
+            let opencv = errors.iter().map(|e| e.2).sum::<f64>() / n;
+            let edges = errors.iter().map(|e| e.3).sum::<f64>() / n;
+            eprintln!(
+                "{category}: {} of {views} views refined; mean corner error OpenCV {opencv:.3} px, \
+                 edges {edges:.3} px",
+                errors.len()
+            );
+            assert!(
+                errors.len() as f64 >= min_refined * views as f64,
+                "{category}"
+            );
+            if !errors.is_empty() {
+                assert!(edges < 0.6 * opencv, "{category}: {edges} vs {opencv}");
+            }
+        }
     }
 }

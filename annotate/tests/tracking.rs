@@ -260,6 +260,16 @@ fn tracked_links_match_the_truth() {
             if e.rotation_deg.is_empty() {
                 continue;
             }
+            // A link whose marker pair fits two relative poses (small markers whose planar
+            // flips nothing in the take settles: seen still, or sliding without turning) is
+            // flagged in the warnings, and only then exempt.
+            let flagged = tracking.warnings.iter().any(|w| {
+                w.starts_with(&format!("link {:?}: the views of markers", e.name))
+                    && w.contains("fit two relative poses")
+            });
+            if flagged {
+                continue;
+            }
             if e.moving {
                 moving_seen += 1;
             }

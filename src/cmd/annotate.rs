@@ -68,6 +68,10 @@ pub struct TakeArgs {
     /// Folder for the labels and QA.
     #[arg(long, short)]
     pub out: PathBuf,
+    /// A JSON or YAML file of annotation settings (`AnnotateOptions`: tracking, fitter, QA
+    /// thresholds); the fields it leaves out keep their defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Print the labels' summary as JSON on standard output.
     #[arg(long)]
     pub json: bool,
@@ -88,6 +92,10 @@ pub struct BatchArgs {
     /// Folder for the labels: one sub-folder per take.
     #[arg(long, short)]
     pub out: PathBuf,
+    /// A JSON or YAML file of annotation settings (`AnnotateOptions`: tracking, fitter, QA
+    /// thresholds); the fields it leaves out keep their defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Only every N-th take starting at I (`I/N`, 0 ≤ I < N), in name order: a job array's task
     /// I of N takes its share with no coordination.
     #[arg(long)]
@@ -237,6 +245,7 @@ pub(crate) fn label_one(
     object: Option<&Path>,
     objects_dir: Option<&Path>,
     out: &Path,
+    options: &AnnotateOptions,
     progress: &dyn Fn(usize, usize),
 ) -> anyhow::Result<Labels> {
     let rig_model = rig_for(recording, rig)?;
@@ -247,7 +256,7 @@ pub(crate) fn label_one(
         &rig_model,
         &object_path,
         &description,
-        &AnnotateOptions::default(),
+        options,
         progress,
     )
     .with_context(|| format!("annotating {}", recording.display()))?;
@@ -332,7 +341,24 @@ fn labels_text(s: &TakeSummary) -> String {
     text
 }
 
+/// The annotation settings of `--config`, or the defaults.
+pub(crate) fn read_options(path: Option<&Path>) -> anyhow::Result<AnnotateOptions> {
+    let Some(path) = path else {
+        return Ok(AnnotateOptions::default());
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading annotation settings {}", path.display()))?;
+    if path.extension().is_some_and(|e| e == "json") {
+        serde_json::from_str(&text)
+            .with_context(|| format!("parsing JSON annotation settings {}", path.display()))
+    } else {
+        serde_yaml_ng::from_str(&text)
+            .with_context(|| format!("parsing YAML annotation settings {}", path.display()))
+    }
+}
+
 fn take(args: &TakeArgs) -> anyhow::Result<ExitCode> {
+    let options = read_options(args.config.as_deref())?;
     let bar = progress::bar(0, "tracking markers", "frame sets", args.json);
     let labels = label_one(
         &args.recording,
@@ -340,6 +366,7 @@ fn take(args: &TakeArgs) -> anyhow::Result<ExitCode> {
         args.object.as_deref(),
         None,
         &args.out,
+        &options,
         &|done, total| {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
@@ -385,7 +412,7 @@ struct BatchRow {
 }
 
 /// One take of a batch: skipped when labelled, else labelled; an error becomes its row.
-fn label_in_batch(recording: &Path, args: &BatchArgs) -> BatchRow {
+fn label_in_batch(recording: &Path, args: &BatchArgs, options: &AnnotateOptions) -> BatchRow {
     let stem = recording
         .file_stem()
         .map_or_else(|| "take".into(), |s| s.to_string_lossy().into_owned());
@@ -405,6 +432,7 @@ fn label_in_batch(recording: &Path, args: &BatchArgs) -> BatchRow {
         None,
         args.objects.as_deref(),
         &out,
+        options,
         &|_, _| {},
     ) {
         Ok(l) => BatchRow {
@@ -425,6 +453,7 @@ fn label_in_batch(recording: &Path, args: &BatchArgs) -> BatchRow {
 }
 
 fn batch(args: &BatchArgs) -> anyhow::Result<ExitCode> {
+    let options = read_options(args.config.as_deref())?;
     let mut takes: Vec<PathBuf> = std::fs::read_dir(&args.recordings)
         .with_context(|| format!("reading folder {}", args.recordings.display()))?
         .filter_map(Result::ok)
@@ -456,7 +485,7 @@ fn batch(args: &BatchArgs) -> anyhow::Result<ExitCode> {
                 loop {
                     let k = next.fetch_add(1, Ordering::Relaxed);
                     let Some(recording) = takes.get(k) else { break };
-                    let row = label_in_batch(recording, args);
+                    let row = label_in_batch(recording, args, &options);
                     bar.inc(1);
                     if let Ok(mut rows) = rows.lock() {
                         rows.push(row);

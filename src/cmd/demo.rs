@@ -134,6 +134,7 @@ fn annotate_takes(
                 None,
                 None,
                 &dir,
+                &pokenet_annotate::AnnotateOptions::default(),
                 &|_, _| {},
             )
             .and_then(|labels| {
