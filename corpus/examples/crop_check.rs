@@ -35,6 +35,26 @@ fn main() {
         {
             Ok((p, Some(q))) => {
                 all.add(&q);
+                if std::env::var_os("CROP_CHECK_FRAMES").is_some() {
+                    let truth =
+                        pokenet_sim::GroundTruth::load(&pokenet_sim::truth_path(&source.recording))
+                            .unwrap();
+                    for (k, d) in p.detail.iter().enumerate() {
+                        let f = pokenet_corpus::crop_quality(
+                            &truth,
+                            "cam0_depth",
+                            std::slice::from_ref(d),
+                        )
+                        .unwrap();
+                        println!(
+                            "  frame {k}: kept {} precision {:.3} recall {:.3} counts {:?}",
+                            f.kept,
+                            f.precision(),
+                            f.recall(),
+                            p.report.counts[k]
+                        );
+                    }
+                }
                 let kept_min = p.report.counts.iter().map(|c| c.kept).min().unwrap_or(0);
                 println!(
                     "{:28} precision {:5.1} %  recall {:5.1} %  hand {:6}  kept_min {kept_min:6}  planes {}  {:.2} s",

@@ -315,7 +315,7 @@ impl CropRegion {
                 }
             }
         }
-        let m = options.margin_m as f32;
+        let m = options.margin_m.max(0.5 * self.extent_m[0]) as f32;
         let near: Vec<bool> = (0..sizes.len())
             .map(|c| {
                 sizes[c] >= options.min_cluster_points
@@ -346,4 +346,109 @@ pub fn seeds_from_anchors(anchors: &[Vector3<f64>]) -> Vec<[f32; 3]> {
         .iter()
         .map(|a| [a.x as f32, a.y as f32, a.z as f32])
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    /// A synthetic room seen from the origin: floor 0.8 m below the camera, a wall at z = 1.95 m,
+    /// a 0.5 × 0.4 × 0.3 m box standing on the floor at z ≈ 1.6 m, a hand-sized blob beside it
+    /// and a few stray points. Returns the points and what each is (0 room, 1 object, 2 hand,
+    /// 3 stray).
+    fn scene(seed: u64) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        let noise = |rng: &mut ChaCha8Rng, z: f32| rng.random_range(-1.0..1.0f32) * 0.002 * z * z;
+        for _ in 0..30000 {
+            let (x, z) = (
+                rng.random_range(-1.5..1.5f32),
+                rng.random_range(0.8..1.95f32),
+            );
+            // Floor, not under the box (occluded there).
+            if x.abs() < 0.25 && z > 1.4 && z < 1.8 {
+                continue;
+            }
+            p.push([x, 0.8 + noise(&mut rng, z), z]);
+            what.push(0);
+        }
+        for _ in 0..30000 {
+            let (x, y) = (
+                rng.random_range(-1.5..1.5f32),
+                rng.random_range(-1.0..0.8f32),
+            );
+            if x.abs() < 0.25 && y > 0.5 {
+                continue;
+            }
+            p.push([x, y, 1.95 + noise(&mut rng, 1.95)]);
+            what.push(0);
+        }
+        // The box's front face (z = 1.4) and top (y = 0.5).
+        for _ in 0..8000 {
+            let (x, y) = (
+                rng.random_range(-0.25..0.25f32),
+                rng.random_range(0.5..0.8f32),
+            );
+            p.push([x, y, 1.4 + noise(&mut rng, 1.4)]);
+            what.push(1);
+        }
+        for _ in 0..6000 {
+            let (x, z) = (
+                rng.random_range(-0.25..0.25f32),
+                rng.random_range(1.4..1.8f32),
+            );
+            p.push([x, 0.5 + noise(&mut rng, z), z]);
+            what.push(1);
+        }
+        // A hand 10 cm in front of the box's right edge, not touching it.
+        for _ in 0..1500 {
+            p.push([
+                0.3 + rng.random_range(-0.04..0.04f32),
+                0.6 + rng.random_range(-0.04..0.04f32),
+                1.28 + rng.random_range(-0.02..0.02f32),
+            ]);
+            what.push(2);
+        }
+        for _ in 0..20 {
+            p.push([
+                rng.random_range(-0.6..0.6f32),
+                rng.random_range(-0.3..0.4f32),
+                rng.random_range(0.9..1.3f32),
+            ]);
+            what.push(3);
+        }
+        (p, what)
+    }
+
+    #[test]
+    fn crop_keeps_the_object_and_the_hand_and_drops_the_room_and_strays() {
+        let (points, what) = scene(4);
+        let options = CropOptions::default();
+        // A hinge on the box's left front edge.
+        let seeds = [[-0.25f32, 0.65, 1.4]];
+        let region = CropRegion::plan(&seeds, [0.5, 0.4, 0.3], &points, &options);
+        assert_eq!(
+            region.planes.len(),
+            2,
+            "floor and wall: {:?}",
+            region.planes
+        );
+        let (kept, counts) = region.crop(&points, &options);
+        assert_eq!(counts.kept, kept.len());
+        let count = |w: u8| kept.iter().filter(|&&i| what[i] == w).count();
+        let total = |w: u8| what.iter().filter(|&&x| x == w).count();
+        assert_eq!(count(0), 0, "room points kept");
+        assert_eq!(count(3), 0, "stray points kept");
+        assert!(
+            count(1) as f64 > 0.97 * total(1) as f64,
+            "{} of {}",
+            count(1),
+            total(1)
+        );
+        assert_eq!(count(2), total(2), "the hand near the object stays");
+    }
 }

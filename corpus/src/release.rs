@@ -257,7 +257,7 @@ pub fn dataset_card(m: &Manifest, clips: &[Clip]) -> String {
     let _ = writeln!(s, "## How clips were made\n");
     let _ = writeln!(
         s,
-        "- **Crop**: a ball around the labelled joint anchors with the object's diagonal plus {} m as radius; the room's planes (support, walls: RANSAC planes wider than the object) and everything behind them removed; isolated points (fewer than {} in their {} m voxel and its neighbours) removed; connected clusters at the object kept, and clusters of at least {} points near it (the demonstrator's hand and arm) kept too.",
+        "- **Crop**: a ball around the labelled joint anchors with the object's diagonal plus {} m as radius; the room's planes (RANSAC planes of the first frame: the support facing up with the object on it, walls with the object in front; wider than the object could be or with nothing seen behind them) removed with everything behind them, in a band that follows the depth noise measured on each plane; a wall the object is set into keeps the object's width × height; isolated points (fewer than {} in their {} m voxel and its neighbours) removed; connected clusters at the object kept, and clusters of at least {} points near it (the demonstrator's hand and arm) kept too.",
         p.crop.margin_m, p.crop.min_neighbours, p.crop.voxel_m, p.crop.min_cluster_points
     );
     let _ = writeln!(
@@ -330,7 +330,7 @@ pub fn dataset_card(m: &Manifest, clips: &[Clip]) -> String {
     let _ = writeln!(s, "\n## Known limitations\n");
     let _ = writeln!(
         s,
-        "- One depth camera per clip; points carry no colour.\n- Observed ranges are what the demonstration showed, not mechanical limits.\n- The crop keeps the demonstrator's hand and arm where they are inside the object's region, on purpose (the model learns from the interaction); it may keep small bits of the support next to the object and lose a centimetre of the object where it touches the support.\n- Marker tracking accuracy limits the labels; the annotation's 1σ is in each clip (`__metadata__.joints`).\n- Virtual-lab takes are synthetic: the room is a floor, walls and a table."
+        "- One depth camera per clip; points carry no colour.\n- Observed ranges are what the demonstration showed, not mechanical limits.\n- The crop keeps the demonstrator's hand and arm where they are inside the object's region, on purpose (the model learns from the interaction); it may keep small bits of the support next to the object and lose a centimetre of the object where it touches the support.\n- The crop relies on the labelled anchors lying on the object: a badly labelled take is badly cropped. Measured weak cases on virtual-lab takes: objects set into a wall (sliding windows) keep some of the wall around them, thin objects lying on their support (a closed laptop) lose part of their top, and an object filmed level with its support can keep some of the support.\n- Marker tracking accuracy limits the labels; the annotation's 1σ is in each clip (`__metadata__.joints`).\n- Virtual-lab takes are synthetic: the room is a floor, walls and a table."
     );
     let _ = writeln!(s, "\n## Files\n");
     let _ = writeln!(
