@@ -25,6 +25,9 @@ pub enum Bench {
     /// Corpus packing throughput: clips per second (T = 12, N = 4096) from a virtual-lab take at
     /// 30 fps, on one thread and on all, and where the time goes.
     Corpus(super::corpus::BenchArgs),
+    /// PokeNet training step time, peak memory and inference latency per clip, for the small
+    /// and the official configuration (T = 12, N = 4096, batch 8).
+    Model(super::bench_model::ModelArgs),
 }
 
 /// Options of `pokenet bench annotate`.
@@ -120,6 +123,7 @@ pub fn run(bench: &Bench) -> anyhow::Result<ExitCode> {
         Bench::Capture(args) => capture(args),
         Bench::Annotate(args) => annotate(args),
         Bench::Corpus(args) => super::corpus::bench(args),
+        Bench::Model(args) => super::bench_model::run(args),
     }
 }
 

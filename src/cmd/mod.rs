@@ -9,12 +9,16 @@ use serde::Serialize;
 
 mod annotate;
 mod bench;
+mod bench_model;
 mod calib;
 mod capture;
 mod corpus;
 mod demo;
+mod eval;
 mod inspect;
+mod predict;
 mod sim;
+mod train;
 
 /// Every subcommand.
 #[derive(Debug, Subcommand)]
@@ -37,6 +41,12 @@ pub enum Command {
     /// The labelled corpus: pack annotated takes into clips, merge shards, verify, count, export.
     #[command(subcommand)]
     Corpus(corpus::CorpusCmd),
+    /// Train PokeNet on a corpus (checkpoints, metrics log, loss curves, resume).
+    Train(Box<train::Args>),
+    /// The official metrics of a trained PokeNet on a corpus split, per category.
+    Eval(eval::Args),
+    /// Predict the ordered joints of a clip with a trained PokeNet (JSON and URDF).
+    Predict(predict::Args),
     /// Benchmarks that print a table of figures.
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -52,6 +62,9 @@ pub fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Calib(calib) => calib::run(&calib),
         Command::Capture(capture) => capture::run(&capture),
         Command::Corpus(corpus) => corpus::run(&corpus),
+        Command::Train(args) => train::run(&args),
+        Command::Eval(args) => eval::run(&args),
+        Command::Predict(args) => predict::run(&args),
         Command::Bench(bench) => bench::run(&bench),
     }
 }

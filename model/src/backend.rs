@@ -1,0 +1,203 @@
+//! The backends and entry points that need no generic parameters: the CPU backend (burn's
+//! `flex`) always, the GPU backend (burn's CUDA through cubecl) with the `cuda` feature.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::ModelError;
+use crate::data::{Sequence, load_sequences, open_corpus};
+use crate::inference::{Predictor, evaluate_samples};
+use crate::metrics::{Metrics, SequenceErrors, summarise};
+use crate::model::PokeNetConfig;
+use crate::training::{
+    TrainEvent, TrainOptions, TrainSummary, TrainingConfig, evaluation_samples, train,
+};
+
+/// The CPU backend.
+pub type Cpu = burn::backend::Flex;
+/// The CPU backend with automatic differentiation, for training.
+pub type CpuTraining = burn::backend::Autodiff<Cpu>;
+/// The GPU backend.
+#[cfg(feature = "cuda")]
+pub type Gpu = burn::backend::Cuda;
+/// The GPU backend with automatic differentiation, for training.
+#[cfg(feature = "cuda")]
+pub type GpuTraining = burn::backend::Autodiff<Gpu>;
+
+/// Where to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Device {
+    /// The CPU (all cores).
+    Cpu,
+    /// An NVIDIA GPU by index (needs the `cuda` feature).
+    Cuda(usize),
+}
+
+impl Device {
+    /// `cpu`, `cuda` or `cuda:N`.
+    pub fn parse(s: &str) -> Result<Self, ModelError> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" | "gpu" => Ok(Self::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(|| {
+                    ModelError::Config(format!("device {s:?}: expected cpu, cuda or cuda:N"))
+                }),
+        }
+    }
+
+    #[cfg(not(feature = "cuda"))]
+    fn no_cuda() -> ModelError {
+        ModelError::Config("this build has no GPU backend: build with `--features cuda`".into())
+    }
+}
+
+/// Trains on `device` (see [`train`]).
+pub fn train_on(
+    device: Device,
+    corpus: &Path,
+    run: &Path,
+    config: &TrainingConfig,
+    options: &TrainOptions,
+    on_event: &mut dyn FnMut(&TrainEvent),
+) -> Result<TrainSummary, ModelError> {
+    match device {
+        Device::Cpu => {
+            train::<CpuTraining>(corpus, run, config, options, &Default::default(), on_event)
+        }
+        #[cfg(feature = "cuda")]
+        Device::Cuda(i) => train::<GpuTraining>(
+            corpus,
+            run,
+            config,
+            options,
+            &burn::backend::cuda::CudaDevice::new(i),
+            on_event,
+        ),
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(_) => Err(Device::no_cuda()),
+    }
+}
+
+/// What `pokenet eval` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    /// The weights evaluated.
+    pub checkpoint: String,
+    /// The corpus.
+    pub corpus: String,
+    /// Per split and category, with an `all` row per split.
+    pub metrics: Vec<Metrics>,
+    /// Per sequence.
+    pub sequences: Vec<SequenceErrors>,
+}
+
+fn evaluate_with<B: burn::tensor::backend::Backend>(
+    run: &Path,
+    corpus_dir: &Path,
+    split: Option<&str>,
+    expected: Option<&PokeNetConfig>,
+    device: &B::Device,
+) -> Result<EvalReport, ModelError> {
+    let predictor = Predictor::<B>::load(run, expected, device)?;
+    let corpus = open_corpus(corpus_dir)?;
+    let sequences = load_sequences(&corpus, split, &predictor.config.model)?;
+    if sequences.is_empty() {
+        return Err(ModelError::Empty(format!(
+            "{}: no clips in split {}",
+            corpus_dir.display(),
+            split.unwrap_or("(any)")
+        )));
+    }
+    let samples = evaluation_samples(&sequences, &predictor.config.model)?;
+    let (errors, _) = evaluate_samples(
+        &predictor.model,
+        &samples,
+        &predictor.config.model,
+        &predictor.config.loss,
+        predictor.config.batch_size,
+    );
+    Ok(EvalReport {
+        checkpoint: predictor.weights.display().to_string(),
+        corpus: corpus_dir.display().to_string(),
+        metrics: summarise(&errors),
+        sequences: errors,
+    })
+}
+
+/// Evaluates a run's best checkpoint on a corpus split (all splits with `None`).
+pub fn evaluate_on(
+    device: Device,
+    run: &Path,
+    corpus: &Path,
+    split: Option<&str>,
+    expected: Option<&PokeNetConfig>,
+) -> Result<EvalReport, ModelError> {
+    match device {
+        Device::Cpu => evaluate_with::<Cpu>(run, corpus, split, expected, &Default::default()),
+        #[cfg(feature = "cuda")]
+        Device::Cuda(i) => evaluate_with::<Gpu>(
+            run,
+            corpus,
+            split,
+            expected,
+            &burn::backend::cuda::CudaDevice::new(i),
+        ),
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(_) => Err(Device::no_cuda()),
+    }
+}
+
+/// Predicts the joints of one clip file with a run's best checkpoint.
+pub fn predict_clip_on(
+    device: Device,
+    run: &Path,
+    clip: &Path,
+) -> Result<crate::inference::Prediction, ModelError> {
+    let clip = pokenet_corpus::Clip::read(clip).map_err(|e| ModelError::Corpus(e.to_string()))?;
+    let sequence = Sequence::from_clip(&clip);
+    match device {
+        Device::Cpu => Predictor::<Cpu>::load(run, None, &Default::default())?.predict(&sequence),
+        #[cfg(feature = "cuda")]
+        Device::Cuda(i) => {
+            Predictor::<Gpu>::load(run, None, &burn::backend::cuda::CudaDevice::new(i))?
+                .predict(&sequence)
+        }
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(_) => Err(Device::no_cuda()),
+    }
+}
+
+/// Benchmarks one configuration on `device` (see [`crate::bench::bench_config`]).
+pub fn bench_on(
+    device: Device,
+    name: &str,
+    config: &PokeNetConfig,
+    batch: usize,
+    steps: usize,
+) -> Result<crate::bench::BenchFigures, ModelError> {
+    config.validate().map_err(ModelError::Config)?;
+    match device {
+        Device::Cpu => Ok(crate::bench::bench_config::<CpuTraining>(
+            name,
+            config,
+            batch,
+            steps,
+            &Default::default(),
+        )),
+        #[cfg(feature = "cuda")]
+        Device::Cuda(i) => Ok(crate::bench::bench_config::<GpuTraining>(
+            name,
+            config,
+            batch,
+            steps,
+            &burn::backend::cuda::CudaDevice::new(i),
+        )),
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(_) => Err(Device::no_cuda()),
+    }
+}
