@@ -136,6 +136,88 @@ pub fn sample_points(m: usize, n: usize, seed: u64, clip_id: &str, frame: usize)
 mod tests {
     use super::*;
 
+    fn labels(states: Vec<Option<f64>>, onset_ns: u64, end_ns: u64) -> Labels {
+        use pokenet_annotate::{JointKind, JointLabel, OperationLabel, Qa, TakeInfo};
+        let n = states.len();
+        Labels {
+            schema: pokenet_annotate::LABELS_SCHEMA.into(),
+            schema_version: pokenet_annotate::LABELS_VERSION,
+            software: "test".into(),
+            inputs: vec![],
+            take: TakeInfo {
+                object_id: "o".into(),
+                category: "c".into(),
+                instance: "i".into(),
+                take: 1,
+                rig_id: "r".into(),
+            },
+            frame: "cam0_depth".into(),
+            timestamps_ns: (0..n as u64).map(|f| 1_000 + f * 100_000_000).collect(),
+            links: vec![],
+            joints: vec![JointLabel {
+                name: "j".into(),
+                parent: "base".into(),
+                child: "door".into(),
+                kind: JointKind::Revolute,
+                axis: [0.0, 1.0, 0.0],
+                anchor_m: [0.0, 0.0, 1.0],
+                axis_sigma_deg: 0.1,
+                anchor_sigma_mm: 1.0,
+                state_unit: "rad".into(),
+                inlier: vec![true; n],
+                states,
+                state_sigma: 0.01,
+                observed_range: [0.0, 1.0],
+                residual_rms_mm: 0.0,
+                residual_rms_deg: None,
+                outlier_fraction: 0.0,
+                bic_margin: None,
+                operations: vec![OperationLabel {
+                    onset_ns,
+                    end_ns: Some(end_ns),
+                    from_state: 0.0,
+                    to_state: 1.0,
+                }],
+            }],
+            order: vec!["j".into()],
+            qa: Qa::default(),
+        }
+    }
+
+    #[test]
+    fn frames_keep_the_operation_inside_and_fill_short_gaps() {
+        // 100 frames at 10 Hz, the joint moves from 4.0 s to 6.0 s, unseen at frames 50..=52.
+        let mut states: Vec<Option<f64>> = (0..100)
+            .map(|f| Some((f64::from(f) / 10.0 - 4.0).clamp(0.0, 2.0) / 2.0))
+            .collect();
+        for s in &mut states[50..=52] {
+            *s = None;
+        }
+        let l = labels(states, 1_000 + 4_000_000_000, 1_000 + 6_000_000_000);
+        let (filled, n) = filled_states(&l);
+        assert_eq!(n, 3);
+        assert!((filled[0][51].unwrap() - 0.55).abs() < 1e-9);
+        let frames = sample_frames(&l, 12).unwrap();
+        assert_eq!(frames.len(), 12);
+        assert!(frames.windows(2).all(|w| w[0] < w[1]));
+        let ts = &l.timestamps_ns;
+        assert!(
+            ts[frames[0]] <= 1_000 + 3_500_000_000,
+            "starts before the onset with the lead"
+        );
+        assert!(
+            ts[frames[11]] >= 1_000 + 6_500_000_000,
+            "ends after the operation with the lead"
+        );
+        // Too few frames with states: a clear reason.
+        let short = labels(vec![Some(0.0); 5], 1_000, 2_000);
+        assert!(
+            sample_frames(&short, 12)
+                .unwrap_err()
+                .contains("a clip needs 12")
+        );
+    }
+
     #[test]
     fn point_sampling_is_seeded_and_covers_small_frames() {
         let a = sample_points(1000, 100, 3, "c", 0);
