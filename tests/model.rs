@@ -322,3 +322,67 @@ fn clips_with_fewer_points_than_the_network_takes_are_a_clear_error() {
         "{err}"
     );
 }
+
+#[test]
+fn predict_on_an_annotated_take() {
+    let dir = tempfile::tempdir().unwrap();
+    let takes = dir.path().join("takes");
+    let take = takes.join("microwave.mcap");
+    std::fs::create_dir_all(&takes).unwrap();
+    ok(&pokenet(&[
+        "sim",
+        "--category",
+        "microwave",
+        "--seed",
+        "3",
+        "--fps",
+        "10",
+        "--color-size",
+        "320x180",
+        "--out",
+        s(&take),
+    ]));
+    let labels = dir.path().join("labels");
+    ok(&pokenet(&[
+        "corpus",
+        "truth-labels",
+        "--takes",
+        s(&takes),
+        "--out",
+        s(&labels),
+    ]));
+    let run = short_run(dir.path(), "run", &[]);
+    let json = dir.path().join("joints.json");
+    ok(&pokenet(&[
+        "predict",
+        "--checkpoint",
+        s(&run),
+        "--recording",
+        s(&take),
+        "--labels",
+        s(&labels.join("microwave/labels.json")),
+        "--out",
+        s(&json),
+    ]));
+    let p: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(p["clip_id"], "microwave");
+    assert_eq!(p["slots"][0]["states"].as_array().unwrap().len(), 12);
+    // A clip and a take at once is refused.
+    let clip = std::fs::read_dir(corpus().join("clips"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    fails(&pokenet(&[
+        "predict",
+        "--checkpoint",
+        s(&run),
+        "--clip",
+        s(&clip),
+        "--recording",
+        s(&take),
+        "--out",
+        s(&json),
+    ]));
+}

@@ -159,9 +159,42 @@ pub fn predict_clip_on(
     clip: &Path,
 ) -> Result<crate::inference::Prediction, ModelError> {
     let clip = pokenet_corpus::Clip::read(clip).map_err(|e| ModelError::Corpus(e.to_string()))?;
-    let sequence = Sequence::from_clip(&clip);
+    predict_sequence_on(device, run, &Sequence::from_clip(&clip))
+}
+
+/// Predicts the joints of an annotated take: the take is packed into a clip in memory the way
+/// `pokenet corpus pack` does (the crop around the object uses the labels' anchors and object
+/// size; the frames are sampled around the labelled operations), with the run's T and N.
+pub fn predict_take_on(
+    device: Device,
+    run: &Path,
+    recording: &Path,
+    labels: &Path,
+) -> Result<crate::inference::Prediction, ModelError> {
+    let config: TrainingConfig =
+        crate::files::read_json(&run.join(crate::training::run_files::CONFIG))?;
+    let options = pokenet_corpus::PackOptions {
+        frames: config.model.frames,
+        points: config.model.points,
+        ..pokenet_corpus::PackOptions::default()
+    };
+    let source = pokenet_corpus::TakeSource {
+        recording: recording.to_owned(),
+        labels: labels.to_owned(),
+    };
+    let packed =
+        pokenet_corpus::pack_take(&source, &pokenet_corpus::SplitOptions::default(), &options)
+            .map_err(|e| ModelError::Corpus(e.to_string()))?;
+    predict_sequence_on(device, run, &Sequence::from_clip(&packed.clip))
+}
+
+fn predict_sequence_on(
+    device: Device,
+    run: &Path,
+    sequence: &Sequence,
+) -> Result<crate::inference::Prediction, ModelError> {
     match device {
-        Device::Cpu => Predictor::<Cpu>::load(run, None, &Default::default())?.predict(&sequence),
+        Device::Cpu => Predictor::<Cpu>::load(run, None, &Default::default())?.predict(sequence),
         #[cfg(feature = "cuda")]
         Device::Cuda(i) => {
             Predictor::<Gpu>::load(run, None, &burn::backend::cuda::CudaDevice::new(i))?

@@ -1,10 +1,10 @@
-//! `pokenet predict`: the ordered joints of a clip, as JSON and URDF.
+//! `pokenet predict`: the ordered joints of a clip or an annotated take, as JSON and URDF.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use pokenet_model::backend::{Device, predict_clip_on};
+use pokenet_model::backend::{Device, predict_clip_on, predict_take_on};
 use pokenet_model::files::{write_atomic, write_json};
 
 use super::{print_json, print_text, table};
@@ -16,8 +16,18 @@ pub struct Args {
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// A corpus clip (`.safetensors`).
+    #[arg(
+        long,
+        required_unless_present = "recording",
+        conflicts_with = "recording"
+    )]
+    pub clip: Option<PathBuf>,
+    /// An annotated take (`.mcap`), packed in memory as `pokenet corpus pack` does.
+    #[arg(long, requires = "labels")]
+    pub recording: Option<PathBuf>,
+    /// The take's `labels.json` (with `--recording`: the crop uses its anchors).
     #[arg(long)]
-    pub clip: PathBuf,
+    pub labels: Option<PathBuf>,
     /// Where to write the prediction (JSON).
     #[arg(long)]
     pub out: PathBuf,
@@ -35,13 +45,26 @@ pub struct Args {
 /// Runs `pokenet predict`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let device = Device::parse(&args.device)?;
-    let p = predict_clip_on(device, &args.checkpoint, &args.clip).with_context(|| {
-        format!(
-            "predicting {} with {}",
-            args.clip.display(),
-            args.checkpoint.display()
-        )
-    })?;
+    let p = match (&args.clip, &args.recording, &args.labels) {
+        (Some(clip), _, _) => {
+            predict_clip_on(device, &args.checkpoint, clip).with_context(|| {
+                format!(
+                    "predicting {} with {}",
+                    clip.display(),
+                    args.checkpoint.display()
+                )
+            })?
+        }
+        (None, Some(take), Some(labels)) => predict_take_on(device, &args.checkpoint, take, labels)
+            .with_context(|| {
+                format!(
+                    "predicting {} with {}",
+                    take.display(),
+                    args.checkpoint.display()
+                )
+            })?,
+        _ => anyhow::bail!("give --clip, or --recording with --labels"),
+    };
     write_json(&args.out, &p)?;
     if let Some(urdf) = &args.urdf {
         write_atomic(urdf, p.to_urdf().as_bytes())?;
