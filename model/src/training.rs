@@ -154,7 +154,8 @@ pub enum TrainEvent {
 pub struct TrainOptions {
     /// Continue the run in the folder rather than refuse a folder that holds one.
     pub resume: bool,
-    /// Stop after this many optimiser steps in this call (benchmarks, smoke tests).
+    /// Stop after this many optimiser steps in this call (benchmarks, smoke tests). Steps of an
+    /// unfinished epoch are not saved: a resumed run starts that epoch again.
     pub max_steps: Option<usize>,
 }
 
