@@ -242,12 +242,14 @@ pub(crate) struct FoundPlane {
 }
 
 /// The plane with the most inliers (within `distance_m`) by RANSAC over `iterations` random
-/// triples, refined by least squares on its inliers. Deterministic for a seed.
+/// triples whose plane `accept` takes, refined by least squares on its inliers. Deterministic
+/// for a seed.
 pub(crate) fn find_plane(
     points: &[[f32; 3]],
     distance_m: f64,
     iterations: usize,
     seed: u64,
+    accept: &dyn Fn(&Plane) -> bool,
 ) -> Option<FoundPlane> {
     if points.len() < 3 {
         return None;
@@ -266,6 +268,9 @@ pub(crate) fn find_plane(
         let Some(plane) = Plane::through((b - a).cross(&(c - a)), &a) else {
             continue;
         };
+        if !accept(&plane) {
+            continue;
+        }
         let n = count(&plane);
         if best.as_ref().is_none_or(|(m, _)| n > *m) {
             best = Some((n, plane));
@@ -406,7 +411,7 @@ mod tests {
                 rng.random_range(1.3..1.5f32),
             ]);
         }
-        let f = find_plane(&pts, 0.01, 200, 3).unwrap();
+        let f = find_plane(&pts, 0.01, 200, 3, &|_| true).unwrap();
         assert!(f.plane.normal.y < -0.999, "{:?}", f.plane);
         assert!((f.plane.offset + 1.0).abs() < 0.002, "{:?}", f.plane);
         assert!(f.inliers >= 3000);

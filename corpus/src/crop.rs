@@ -130,6 +130,7 @@ impl CropRegion {
                 options.plane_distance_m,
                 options.plane_iterations,
                 k as u64 + 1,
+                &|_| true,
             ) else {
                 break;
             };
@@ -156,7 +157,8 @@ impl CropRegion {
             let room = object_in_front && (wide || behind < 0.03);
             // A wall the object is set into (seeds within the margin of it): only what lies
             // outside the object's width × height around the seeds is the wall.
-            let set_into = !faces_up && wide && clearance.abs() <= options.margin_m;
+            let set_into =
+                !faces_up && wide && behind < 0.15 && clearance.abs() <= options.margin_m;
             if room {
                 planes.push(found.plane);
                 pts.retain(|p| {
@@ -191,6 +193,30 @@ impl CropRegion {
                 walls_around.push(wall);
             } else {
                 pts.retain(|p| found.plane.distance(p).abs() >= options.plane_distance_m);
+            }
+        }
+        // The support seen at a grazing angle is too small to come first: where no room plane
+        // faces up, one more search among upward planes only (within 30° of up), below every
+        // seed and wider than the object.
+        let up = |p: &Plane| -p.normal.y > 0.866;
+        if !planes.iter().any(up)
+            && let Some(found) = find_plane(
+                &pts,
+                options.plane_distance_m,
+                2 * options.plane_iterations,
+                99,
+                &up,
+            )
+        {
+            let clearance = seeds
+                .iter()
+                .map(|s| found.plane.distance(s))
+                .fold(f64::INFINITY, f64::min);
+            if found.inliers >= 200
+                && clearance > -options.plane_distance_m
+                && found.extent_m[0] > extent_m[0] + 2.0 * options.margin_m
+            {
+                planes.push(found.plane);
             }
         }
         let mut region = Self {
