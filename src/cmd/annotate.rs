@@ -549,7 +549,53 @@ struct EvalSummary {
     order_accuracy: Option<f64>,
     axis_within_2sigma: Option<f64>,
     anchor_within_2sigma: Option<f64>,
+    /// Which of issue 4's accuracy goals these figures meet.
+    goals: Goals,
     per_take: Vec<TakeEval>,
+}
+
+/// Issue 4's accuracy goals, each met or not.
+#[derive(Debug, Serialize)]
+struct Goals {
+    /// At least 50 takes.
+    takes: bool,
+    /// Axis error median ≤ 0.3°, 95th percentile ≤ 1°.
+    axis: bool,
+    /// Anchor line distance median ≤ 2 mm.
+    anchor: bool,
+    /// State error median ≤ 0.3° (revolute) and ≤ 1 mm (prismatic).
+    state: bool,
+    /// Joint type, count and order all correct.
+    structure: bool,
+    /// The true error within 2σ for at least 90% of joints (axis and anchor).
+    coverage: bool,
+    /// All of them.
+    all: bool,
+}
+
+impl Goals {
+    fn of(s: &EvalSummary) -> Self {
+        let le = |v: Option<f64>, max: f64| v.is_some_and(|v| v <= max);
+        let full = |v: f64| (v - 1.0).abs() < 1e-12;
+        let takes = s.takes >= 50;
+        let axis = le(s.axis_deg_median, 0.3) && le(s.axis_deg_p95, 1.0);
+        let anchor = le(s.anchor_mm_median, 2.0);
+        let state = s.state_deg_median.is_none_or(|v| v <= 0.3)
+            && s.state_mm_median.is_none_or(|v| v <= 1.0);
+        let structure =
+            full(s.type_accuracy) && full(s.count_accuracy) && s.order_accuracy.is_none_or(full);
+        let coverage = s.axis_within_2sigma.is_some_and(|v| v >= 0.9)
+            && s.anchor_within_2sigma.is_none_or(|v| v >= 0.9);
+        Self {
+            takes,
+            axis,
+            anchor,
+            state,
+            structure,
+            coverage,
+            all: takes && axis && anchor && state && structure && coverage,
+        }
+    }
 }
 
 fn percentile(values: &[f64], p: f64) -> Option<f64> {
@@ -629,7 +675,7 @@ fn summarise(evals: &[TakeEval]) -> EvalSummary {
         })
     };
     let orders: Vec<bool> = evals.iter().filter_map(|e| e.order_ok).collect();
-    EvalSummary {
+    let mut summary = EvalSummary {
         takes: evals.len(),
         joints: joints.len(),
         axis_deg_median: percentile(&axis, 0.5),
@@ -658,8 +704,19 @@ fn summarise(evals: &[TakeEval]) -> EvalSummary {
                 .filter_map(|j| Some((j.anchor_mm?, j.anchor_sigma_mm?)))
                 .collect(),
         ),
+        goals: Goals {
+            takes: false,
+            axis: false,
+            anchor: false,
+            state: false,
+            structure: false,
+            coverage: false,
+            all: false,
+        },
         per_take: evals.to_vec(),
-    }
+    };
+    summary.goals = Goals::of(&summary);
+    summary
 }
 
 fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
@@ -709,20 +766,28 @@ fn eval_text(s: &EvalSummary) -> String {
         &[4, 5, 6, 7, 8],
     );
     let pct = |v: Option<f64>| v.map_or_else(|| "-".into(), |v| format!("{:.1}%", v * 100.0));
+    let met = |ok: bool| if ok { "yes" } else { "no" }.to_owned();
+    let g = &s.goals;
     text += &table(
-        &["figure", "value"],
+        &["figure", "value", "goal (issue 4)", "met"],
         vec![
             vec![
                 "takes / joints".into(),
                 format!("{} / {}", s.takes, s.joints),
+                "≥ 50 takes".into(),
+                met(g.takes),
             ],
             vec![
                 "axis error median / p95".into(),
                 format!("{} / {} °", f(s.axis_deg_median, 3), f(s.axis_deg_p95, 3)),
+                "≤ 0.3 / ≤ 1 °".into(),
+                met(g.axis),
             ],
             vec![
                 "anchor line distance median".into(),
                 format!("{} mm", f(s.anchor_mm_median, 2)),
+                "≤ 2 mm".into(),
+                met(g.anchor),
             ],
             vec![
                 "state error median (revolute / prismatic)".into(),
@@ -731,6 +796,8 @@ fn eval_text(s: &EvalSummary) -> String {
                     f(s.state_deg_median, 3),
                     f(s.state_mm_median, 2)
                 ),
+                "≤ 0.3 ° / ≤ 1 mm".into(),
+                met(g.state),
             ],
             vec![
                 "type / count / order correct".into(),
@@ -740,6 +807,8 @@ fn eval_text(s: &EvalSummary) -> String {
                     pct(Some(s.count_accuracy)),
                     pct(s.order_accuracy)
                 ),
+                "100% each".into(),
+                met(g.structure),
             ],
             vec![
                 "true error within 2σ (axis / anchor)".into(),
@@ -748,6 +817,8 @@ fn eval_text(s: &EvalSummary) -> String {
                     pct(s.axis_within_2sigma),
                     pct(s.anchor_within_2sigma)
                 ),
+                "≥ 90% each".into(),
+                met(g.coverage),
             ],
         ],
         &[],
