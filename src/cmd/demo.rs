@@ -1,8 +1,9 @@
 //! `pokenet demo`: the whole pipeline on the virtual lab, as far as it exists today: film a
 //! calibration board and calibrate the rig from it (checked against the lab's truth), then record
 //! a few takes of different objects with the same rig, inspect them, label them (marker
-//! tracking and joint fitting), compare the labels with the truth, and pack the labelled takes
-//! into a corpus (checked against the renderer's truth and verified).
+//! tracking and joint fitting), compare the labels with the truth, pack the labelled takes
+//! into a corpus (checked against the renderer's truth and verified), and train, evaluate and
+//! run a small PokeNet on it.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -101,6 +102,7 @@ struct Summary {
     takes: Vec<TakeSummary>,
     annotation: Vec<AnnotationSummary>,
     corpus: super::corpus::DemoCorpus,
+    model: super::train::DemoModel,
 }
 
 /// One take's labels against the lab's truth (or why it has none).
@@ -414,12 +416,15 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         &args.out.join("corpus"),
         args.json,
     )?;
+    let model =
+        super::train::demo_model(&args.out.join("corpus"), &args.out.join("model"), args.json)?;
     if args.json {
         print_json(&Summary {
             calibration,
             takes: summaries,
             annotation,
             corpus,
+            model,
         })?;
         return Ok(ExitCode::SUCCESS);
     }
@@ -478,6 +483,8 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     print_text(&annotation_text(&annotation, &args.out.join("labels")))?;
     println!();
     print_text(&super::corpus::demo_text(&corpus))?;
+    println!();
+    print_text(&super::train::demo_text(&model))?;
     println!(
         "next: `pokenet inspect {}` for the full report",
         summaries

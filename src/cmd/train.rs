@@ -184,3 +184,133 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+/// What `pokenet demo`'s model step did.
+#[derive(Debug, serde::Serialize)]
+pub struct DemoModel {
+    /// The run folder.
+    pub run: PathBuf,
+    /// Why nothing was trained, if so.
+    pub skipped: Option<String>,
+    /// Epochs trained.
+    pub epochs: usize,
+    /// Training loss of the first and the last epoch.
+    pub loss_first_last: Option<(f32, f32)>,
+    /// The official metrics on every split (a handful of clips: a smoke test, not a result).
+    pub metrics: Vec<pokenet_model::metrics::Metrics>,
+    /// The prediction for the first clip (JSON and URDF).
+    pub prediction: Option<(PathBuf, PathBuf)>,
+}
+
+/// `pokenet demo`'s model step: trains the small configuration briefly on the demo's corpus,
+/// evaluates it and predicts its first clip, to show the chain end to end.
+pub fn demo_model(
+    corpus: &std::path::Path,
+    run: &std::path::Path,
+    json: bool,
+) -> anyhow::Result<DemoModel> {
+    let epochs = 30;
+    let mut out = DemoModel {
+        run: run.to_owned(),
+        skipped: None,
+        epochs: 0,
+        loss_first_last: None,
+        metrics: Vec::new(),
+        prediction: None,
+    };
+    if run.exists() {
+        std::fs::remove_dir_all(run).with_context(|| format!("clearing {}", run.display()))?;
+    }
+    let config = TrainingConfig::new(PokeNetConfig::small())
+        .with_epochs(epochs)
+        .with_learning_rate(1e-3);
+    let bar = progress::bar(0, "train PokeNet", "steps", json);
+    let mut on_event = |e: &TrainEvent| match e {
+        TrainEvent::Start { steps_total, .. } => bar.set_length(*steps_total as u64),
+        TrainEvent::Step { step, .. } => bar.set_position(*step as u64),
+        TrainEvent::Epoch(_) => {}
+    };
+    let summary = match train_on(
+        Device::Cpu,
+        corpus,
+        run,
+        &config,
+        &TrainOptions::default(),
+        &mut on_event,
+    ) {
+        Ok(s) => s,
+        Err(pokenet_model::ModelError::Empty(why)) => {
+            bar.finish_and_clear();
+            out.skipped = Some(why);
+            return Ok(out);
+        }
+        Err(e) => return Err(e).context("training on the demo corpus"),
+    };
+    bar.finish_and_clear();
+    out.epochs = summary.state.epochs_done;
+    out.loss_first_last = summary
+        .state
+        .train_loss
+        .first()
+        .zip(summary.state.train_loss.last())
+        .map(|(a, b)| (a.total, b.total));
+    out.metrics =
+        pokenet_model::backend::evaluate_on(Device::Cpu, run, corpus, None, None)?.metrics;
+    let first = pokenet_model::data::open_corpus(corpus)?;
+    if let Some(entry) = first.clips(None).next() {
+        let p = pokenet_model::backend::predict_clip_on(Device::Cpu, run, &first.clip_path(entry))?;
+        let (json_path, urdf_path) = (run.join("prediction.json"), run.join("prediction.urdf"));
+        pokenet_model::files::write_json(&json_path, &p)?;
+        pokenet_model::files::write_atomic(&urdf_path, p.to_urdf().as_bytes())?;
+        out.prediction = Some((json_path, urdf_path));
+    }
+    Ok(out)
+}
+
+/// The demo's model step as text.
+pub fn demo_text(m: &DemoModel) -> String {
+    if let Some(why) = &m.skipped {
+        return format!("model: not trained ({why})\n");
+    }
+    let mut s = format!(
+        "model: small PokeNet trained {} epochs on the demo corpus in {} (loss {}); a handful of clips, so the figures below test the chain, they are not a result\n",
+        m.epochs,
+        m.run.display(),
+        m.loss_first_last
+            .map_or("-".into(), |(a, b)| format!("{a:.3} → {b:.3}"))
+    );
+    let rows = m
+        .metrics
+        .iter()
+        .map(|r| {
+            vec![
+                r.split.clone(),
+                r.category.clone(),
+                r.sequences.to_string(),
+                r.axis_deg.show(),
+                r.disp_cm.show(),
+                r.state.show(),
+            ]
+        })
+        .collect();
+    s.push_str(&table(
+        &[
+            "split",
+            "object",
+            "clips",
+            "axis (°)",
+            "displacement (cm)",
+            "state (deg/cm)",
+        ],
+        rows,
+        &[2, 3, 4, 5],
+    ));
+    if let Some((j, u)) = &m.prediction {
+        s.push_str(&format!(
+            "prediction of the first clip: {} and {}\n",
+            j.display(),
+            u.display()
+        ));
+    }
+    s
+}
