@@ -50,7 +50,8 @@ pub struct Args {
     /// Split to validate on (chooses the best checkpoint).
     #[arg(long, default_value = "val")]
     pub val_split: String,
-    /// Continue the run in `--out`.
+    /// Continue the run in `--out` from its last finished epoch, with the configuration it was
+    /// started with (its `config.json`: the other options are ignored).
     #[arg(long)]
     pub resume: bool,
     /// Stop after this many steps (smoke tests).
