@@ -342,19 +342,11 @@ fn labels_text(s: &TakeSummary) -> String {
 }
 
 /// The annotation settings of `--config`, or the defaults.
-pub(crate) fn read_options(path: Option<&Path>) -> anyhow::Result<AnnotateOptions> {
-    let Some(path) = path else {
-        return Ok(AnnotateOptions::default());
-    };
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading annotation settings {}", path.display()))?;
-    if path.extension().is_some_and(|e| e == "json") {
-        serde_json::from_str(&text)
-            .with_context(|| format!("parsing JSON annotation settings {}", path.display()))
-    } else {
-        serde_yaml_ng::from_str(&text)
-            .with_context(|| format!("parsing YAML annotation settings {}", path.display()))
-    }
+fn read_options(path: Option<&Path>) -> anyhow::Result<AnnotateOptions> {
+    path.map_or_else(
+        || Ok(AnnotateOptions::default()),
+        |path| super::read_settings(path, "annotation settings"),
+    )
 }
 
 fn take(args: &TakeArgs) -> anyhow::Result<ExitCode> {

@@ -179,19 +179,6 @@ fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
     }
 }
 
-fn read_overrides(path: &Path) -> anyhow::Result<serde_json::Value> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading settings file {}", path.display()))?;
-    let is_json = path.extension().is_some_and(|e| e == "json");
-    if is_json {
-        serde_json::from_str(&text)
-            .with_context(|| format!("parsing JSON settings file {}", path.display()))
-    } else {
-        serde_yaml_ng::from_str(&text)
-            .with_context(|| format!("parsing YAML settings file {}", path.display()))
-    }
-}
-
 impl Args {
     /// The board these flags describe.
     fn board_description(&self, kind: BoardArg) -> anyhow::Result<Board> {
@@ -230,7 +217,7 @@ impl Args {
         config.take = take;
         if let Some(path) = &self.config {
             let mut value = serde_json::to_value(&config)?;
-            merge(&mut value, read_overrides(path)?);
+            merge(&mut value, super::read_settings(path, "settings file")?);
             config = serde_json::from_value(value)
                 .with_context(|| format!("settings file {}", path.display()))?;
         }
