@@ -285,3 +285,25 @@ fn bench_annotate_reports_both_rates() {
         "{v}"
     );
 }
+
+#[test]
+fn annotation_settings_with_an_unknown_field_are_refused_naming_field_and_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("settings.json");
+    std::fs::write(&config, r#"{"track": {"edge_refinment": true}}"#).unwrap();
+    let out = pokenet(&[
+        os("annotate"),
+        os("take"),
+        os("--recording"),
+        dir.path().join("missing.mcap").as_os_str(),
+        os("--out"),
+        dir.path().join("labels").as_os_str(),
+        os("--config"),
+        config.as_os_str(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("edge_refinment"), "{err}");
+    assert!(err.contains(&config.display().to_string()), "{err}");
+    assert!(!dir.path().join("labels").exists());
+}
