@@ -29,6 +29,9 @@ pub struct AnnotateOptions {
     pub fit: FitOptions,
     /// Warn when a link is seen in fewer than this share of the frames.
     pub min_seen_fraction: f64,
+    /// Warn when a movable link is unseen for at least this long between two of its
+    /// sightings, seconds.
+    pub max_unseen_gap_s: f64,
     /// Warn when the chosen model beats the runner-up by less BIC than this.
     pub weak_bic_margin: f64,
     /// Warn when more than this share of a joint's samples are outliers.
@@ -44,6 +47,7 @@ impl Default for AnnotateOptions {
             track: TrackOptions::default(),
             fit: FitOptions::default(),
             min_seen_fraction: 0.5,
+            max_unseen_gap_s: 1.0,
             weak_bic_margin: 10.0,
             max_outlier_fraction: 0.1,
             reparent_residual_ratio: 0.5,
@@ -102,6 +106,20 @@ fn relative_track(
         }
     }
     (frames, poses, times)
+}
+
+/// The longest run of frame sets without a pose between two with one: the frame sets that
+/// bound it (the last seen before, the first seen after).
+fn longest_gap<T>(poses: &[Option<T>]) -> Option<(usize, usize)> {
+    let seen: Vec<usize> = poses
+        .iter()
+        .enumerate()
+        .filter_map(|(f, p)| p.as_ref().map(|_| f))
+        .collect();
+    seen.windows(2)
+        .map(|w| (w[0], w[1]))
+        .filter(|(a, b)| b - a > 1)
+        .max_by_key(|(a, b)| b - a)
 }
 
 /// A robust mean of the poses seen: the rotation that minimises the chordal distance to the
@@ -276,6 +294,24 @@ pub fn annotate_take(
                 seen_fraction * 100.0
             ));
         }
+        // A movable part hidden for a long stretch between its sightings (a lid whose markers
+        // turn away as it opens): whatever it did there is missing from its labels.
+        if i != base
+            && let Some((from, to)) = longest_gap(&link.poses)
+        {
+            let gap_s = tracking.frames[to]
+                .timestamp_ns
+                .saturating_sub(tracking.frames[from].timestamp_ns) as f64
+                * 1e-9;
+            if gap_s >= options.max_unseen_gap_s {
+                warnings.push(format!(
+                    "link {:?} is unseen for {gap_s:.1} s between frame sets {from} and {to}: a \
+                     motion there is not in its labels (its observed range may be far short of \
+                     what it did)",
+                    link.name
+                ));
+            }
+        }
         if link.flips_corrected > 0 {
             warnings.push(format!(
                 "link {:?}: {} single-marker pose flips corrected",
@@ -439,4 +475,21 @@ pub fn annotate_take(
         tracking,
         fits,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::longest_gap;
+
+    #[test]
+    fn longest_gap_is_the_longest_run_hidden_between_two_sightings() {
+        let seen = |pattern: &str| -> Vec<Option<()>> {
+            pattern.chars().map(|c| (c == 'x').then_some(())).collect()
+        };
+        assert_eq!(longest_gap(&seen("xx..x.....xx")), Some((4, 10)));
+        // Unseen at the start or the end is not a gap between sightings.
+        assert_eq!(longest_gap(&seen("...xxx...")), None);
+        assert_eq!(longest_gap(&seen("")), None);
+        assert_eq!(longest_gap(&seen("x.x")), Some((0, 2)));
+    }
 }
