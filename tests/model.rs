@@ -8,7 +8,8 @@
 //!   evaluation with the official metrics);
 //! - the run folder: `config.json`, best and last checkpoints, `metrics.jsonl`, `loss.png`;
 //!   resuming continues from the last epoch and a folder holding a run is not overwritten;
-//! - `predict` writes JSON and URDF;
+//! - `predict` writes JSON and URDF, from a clip, an annotated take, and a raw take annotated
+//!   in-process (a take without rig calibration or object description is a clear error);
 //! - bad input: a corpus of another format version, a checkpoint of another configuration (asked
 //!   for, or its weights swapped in), clips with fewer points than the network takes.
 
@@ -63,6 +64,46 @@ fn eval(run: &Path, extra: &[&str]) -> Output {
     ];
     args.extend_from_slice(extra);
     pokenet(&args)
+}
+
+/// `pokenet predict --recording TAKE [--labels L] --out OUT [--urdf U]` with a run.
+fn predict_take(
+    run: &Path,
+    take: &Path,
+    labels: Option<&Path>,
+    out: &Path,
+    urdf: Option<&Path>,
+) -> Output {
+    let mut args = vec![
+        "predict",
+        "--checkpoint",
+        s(run),
+        "--recording",
+        s(take),
+        "--out",
+        s(out),
+    ];
+    if let Some(l) = labels {
+        args.extend(["--labels", s(l)]);
+    }
+    if let Some(u) = urdf {
+        args.extend(["--urdf", s(u)]);
+    }
+    pokenet(&args)
+}
+
+/// Simulates `DIR/microwave.mcap` (its truth and object description beside it) with `extra`.
+fn sim_microwave(dir: &Path, extra: &[&str]) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let take = dir.join("microwave.mcap");
+    let mut args = vec!["sim", "--category", "microwave", "--out", s(&take)];
+    args.extend_from_slice(extra);
+    ok(&pokenet(&args));
+    take
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 fn s(p: &Path) -> &str {
@@ -327,21 +368,10 @@ fn clips_with_fewer_points_than_the_network_takes_are_a_clear_error() {
 fn predict_on_an_annotated_take() {
     let dir = tempfile::tempdir().unwrap();
     let takes = dir.path().join("takes");
-    let take = takes.join("microwave.mcap");
-    std::fs::create_dir_all(&takes).unwrap();
-    ok(&pokenet(&[
-        "sim",
-        "--category",
-        "microwave",
-        "--seed",
-        "3",
-        "--fps",
-        "10",
-        "--color-size",
-        "320x180",
-        "--out",
-        s(&take),
-    ]));
+    let take = sim_microwave(
+        &takes,
+        &["--seed", "3", "--fps", "10", "--color-size", "320x180"],
+    );
     let labels = dir.path().join("labels");
     ok(&pokenet(&[
         "corpus",
@@ -353,18 +383,14 @@ fn predict_on_an_annotated_take() {
     ]));
     let run = short_run(dir.path(), "run", &[]);
     let json = dir.path().join("joints.json");
-    ok(&pokenet(&[
-        "predict",
-        "--checkpoint",
-        s(&run),
-        "--recording",
-        s(&take),
-        "--labels",
-        s(&labels.join("microwave/labels.json")),
-        "--out",
-        s(&json),
-    ]));
-    let p: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    ok(&predict_take(
+        &run,
+        &take,
+        Some(&labels.join("microwave/labels.json")),
+        &json,
+        None,
+    ));
+    let p = read_json(&json);
     assert_eq!(p["clip_id"], "microwave");
     assert_eq!(p["slots"][0]["states"].as_array().unwrap().len(), 12);
     // A clip and a take at once is refused.
@@ -385,4 +411,92 @@ fn predict_on_an_annotated_take() {
         "--out",
         s(&json),
     ]));
+}
+
+/// `predict --recording` without labels: the raw take (rig calibration and object description,
+/// no labels) is annotated in-process for the crop. Full-size colour: at 320x180 or 640x360 the
+/// markers are too small for the tracker.
+#[test]
+fn predict_on_a_raw_take_annotates_it_in_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let take = sim_microwave(
+        &dir.path().join("takes"),
+        &["--seed", "5", "--fps", "5", "--color-encoding", "mono8"],
+    );
+    let run = short_run(dir.path(), "run", &[]);
+    let (json, urdf) = (
+        dir.path().join("joints.json"),
+        dir.path().join("joints.urdf"),
+    );
+    let predict = |recording: &Path| predict_take(&run, recording, None, &json, Some(&urdf));
+    ok(&predict(&take));
+    let p = read_json(&json);
+    assert_eq!(p["format"], "pokenet.prediction");
+    assert_eq!(p["clip_id"], "microwave");
+    assert!(p["frame"].as_str().unwrap().contains("optical frame"));
+    let slots = p["slots"].as_array().unwrap();
+    assert_eq!(slots.len(), 6);
+    for j in slots.iter().chain(p["joints"].as_array().unwrap()) {
+        assert!(["revolute", "prismatic"].contains(&j["type"].as_str().unwrap()));
+        let axis: Vec<f64> = j["axis"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let norm = axis.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-3, "unit axis: {axis:?}");
+        assert_eq!(j["anchor_m"].as_array().unwrap().len(), 3);
+        assert_eq!(j["states"].as_array().unwrap().len(), 12);
+        assert!(j["confidence"].as_f64().unwrap() >= 0.0);
+    }
+    let urdf_text = std::fs::read_to_string(&urdf).unwrap();
+    assert!(urdf_text.contains("<robot"));
+    assert_eq!(
+        urdf_text.matches("<joint ").count(),
+        p["joints"].as_array().unwrap().len()
+    );
+
+    // The same as annotating to a file first and predicting with `--labels`: the in-memory
+    // labels pack the same clip.
+    let labels = dir.path().join("labels");
+    ok(&pokenet(&[
+        "annotate",
+        "take",
+        "--recording",
+        s(&take),
+        "--out",
+        s(&labels),
+    ]));
+    let from_file = dir.path().join("from-file.json");
+    ok(&predict_take(
+        &run,
+        &take,
+        Some(&labels.join("labels.json")),
+        &from_file,
+        None,
+    ));
+    assert_eq!(
+        p,
+        read_json(&from_file),
+        "raw take and annotated take give the same prediction"
+    );
+
+    // Without its object description: an error naming the file looked for.
+    let bare = dir.path().join("bare");
+    std::fs::create_dir_all(&bare).unwrap();
+    let lone = bare.join("microwave.mcap");
+    std::fs::copy(&take, &lone).unwrap();
+    let err = fails(&predict(&lone));
+    assert!(
+        err.contains("no object description") && err.contains("microwave-0005.object.yaml"),
+        "{err}"
+    );
+    // A take recorded without a rig calibration (the committed synthetic capture).
+    let uncalibrated = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/capture/synthetic.mcap");
+    let err = fails(&predict(&uncalibrated));
+    assert!(
+        err.contains("synthetic.mcap") && err.contains("without a calibration"),
+        "{err}"
+    );
 }

@@ -47,6 +47,18 @@ pub fn load_labels(path: &Path) -> Result<(Labels, String), CorpusError> {
     }
     let labels: Labels =
         serde_json::from_value(value).map_err(|e| bad("(schema)", e.to_string()))?;
+    check_labels(&labels, path)?;
+    Ok((labels, crate::sha256_hex(&bytes)))
+}
+
+/// Checks what the packer relies on: one state per labelled frame for every joint, unit axes,
+/// finite anchors. Errors name `path` (the labels file, or where in-memory labels came from).
+pub fn check_labels(labels: &Labels, path: &Path) -> Result<(), CorpusError> {
+    let bad = |field: &str, reason: String| CorpusError::Labels {
+        path: path.to_owned(),
+        field: field.into(),
+        reason,
+    };
     let n = labels.timestamps_ns.len();
     for (k, j) in labels.joints.iter().enumerate() {
         if j.states.len() != n {
@@ -66,5 +78,5 @@ pub fn load_labels(path: &Path) -> Result<(Labels, String), CorpusError> {
             ));
         }
     }
-    Ok((labels, crate::sha256_hex(&bytes)))
+    Ok(())
 }

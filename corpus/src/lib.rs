@@ -81,13 +81,15 @@ pub use crop::{CropCounts, CropRegion};
 pub use error::CorpusError;
 pub use export::{ExportReport, OfficialMeta, export_official, official_meta, pcd_bytes};
 pub use files::{sha256_file, sha256_hex, write_atomic};
-pub use labels::load_labels;
+pub use labels::{check_labels, load_labels};
 pub use manifest::{
     CARD_FILE, CLIPS_DIR, CORPUS_FORMAT, CORPUS_FORMAT_VERSION, CategoryEntry, ClipEntry, Corpus,
     MANIFEST_FILE, Manifest, ObjectEntry, SUMS_FILE, SplitsInfo,
 };
 pub use options::{CropOptions, PackOptions};
-pub use pack::{ClipReport, FrameDetail, PackTiming, PackedTake, TakeSource, pack_take};
+pub use pack::{
+    ClipReport, FrameDetail, PackTiming, PackedTake, TakeSource, pack_labelled_take, pack_take,
+};
 pub use release::{
     LabelError, QualitySummary, SETTINGS_KEY, clip_rel_path, dataset_card, entry_of,
     quality_summary, settings_sha256, write_index,

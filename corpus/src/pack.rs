@@ -138,6 +138,50 @@ pub fn pack_take(
     options.validate()?;
     let t_open = Instant::now();
     let (labels, labels_sha256) = crate::labels::load_labels(&source.labels)?;
+    pack_with_labels(source, &labels, labels_sha256, splits, options, t_open)
+}
+
+/// Packs one take with labels held in memory (as `pokenet_annotate::annotate_take` returns
+/// them), exactly as [`pack_take`] packs them from a file: the same checks (errors about the
+/// labels name `labels_origin`, e.g. the recording they were made from), and the clip's
+/// `labels_sha256` is that of the labels' pretty JSON, the bytes `pokenet annotate take` writes.
+pub fn pack_labelled_take(
+    recording: &Path,
+    labels: &Labels,
+    labels_origin: &Path,
+    splits: &SplitOptions,
+    options: &PackOptions,
+) -> Result<PackedTake, CorpusError> {
+    options.validate()?;
+    let t_open = Instant::now();
+    crate::labels::check_labels(labels, labels_origin)?;
+    let json = serde_json::to_vec_pretty(labels).map_err(|e| CorpusError::Labels {
+        path: labels_origin.to_owned(),
+        field: "file".into(),
+        reason: format!("the labels do not serialise: {e}"),
+    })?;
+    let source = TakeSource {
+        recording: recording.to_owned(),
+        labels: labels_origin.to_owned(),
+    };
+    pack_with_labels(
+        &source,
+        labels,
+        crate::sha256_hex(&json),
+        splits,
+        options,
+        t_open,
+    )
+}
+
+fn pack_with_labels(
+    source: &TakeSource,
+    labels: &Labels,
+    labels_sha256: String,
+    splits: &SplitOptions,
+    options: &PackOptions,
+    t_open: Instant,
+) -> Result<PackedTake, CorpusError> {
     let recording = &source.recording;
     let take = Take::open(recording).map_err(|e| take_err(recording, e.to_string()))?;
     if labels.joints.iter().all(|j| j.kind == JointKind::Rigid) {
@@ -192,7 +236,7 @@ pub fn pack_take(
             [e; 3]
         }
     };
-    let frames = sample_frames(&labels, options.frames).map_err(|r| take_err(recording, r))?;
+    let frames = sample_frames(labels, options.frames).map_err(|r| take_err(recording, r))?;
     let clip_id = source.clip_id();
     let mut timing = PackTiming {
         open_s: t_open.elapsed().as_secs_f64(),
@@ -294,7 +338,7 @@ pub fn pack_take(
             points.push(clouds[k].0[kept[i]]);
         }
     }
-    let (joints, states, filled) = clip_labels(&labels, &frames);
+    let (joints, states, filled) = clip_labels(labels, &frames);
     let t0 = labels.timestamps_ns.first().copied().unwrap_or(0);
     let split = splits.split_of(&labels.take.category, &labels.take.object_id);
     let mut extra = BTreeMap::new();

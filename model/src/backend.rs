@@ -162,6 +162,17 @@ pub fn predict_clip_on(
     predict_sequence_on(device, run, &Sequence::from_clip(&clip))
 }
 
+/// `pokenet corpus pack`'s default options with the run's T and N.
+fn pack_options_of(run: &Path) -> Result<pokenet_corpus::PackOptions, ModelError> {
+    let config: TrainingConfig =
+        crate::files::read_json(&run.join(crate::training::run_files::CONFIG))?;
+    Ok(pokenet_corpus::PackOptions {
+        frames: config.model.frames,
+        points: config.model.points,
+        ..pokenet_corpus::PackOptions::default()
+    })
+}
+
 /// Predicts the joints of an annotated take: the take is packed into a clip in memory the way
 /// `pokenet corpus pack` does (the crop around the object uses the labels' anchors and object
 /// size; the frames are sampled around the labelled operations), with the run's T and N.
@@ -171,13 +182,7 @@ pub fn predict_take_on(
     recording: &Path,
     labels: &Path,
 ) -> Result<crate::inference::Prediction, ModelError> {
-    let config: TrainingConfig =
-        crate::files::read_json(&run.join(crate::training::run_files::CONFIG))?;
-    let options = pokenet_corpus::PackOptions {
-        frames: config.model.frames,
-        points: config.model.points,
-        ..pokenet_corpus::PackOptions::default()
-    };
+    let options = pack_options_of(run)?;
     let source = pokenet_corpus::TakeSource {
         recording: recording.to_owned(),
         labels: labels.to_owned(),
@@ -185,6 +190,28 @@ pub fn predict_take_on(
     let packed =
         pokenet_corpus::pack_take(&source, &pokenet_corpus::SplitOptions::default(), &options)
             .map_err(|e| ModelError::Corpus(e.to_string()))?;
+    predict_sequence_on(device, run, &Sequence::from_clip(&packed.clip))
+}
+
+/// Predicts the joints of a take with labels held in memory (a raw take annotated in-process,
+/// see `pokenet predict --recording` without `--labels`): packed into a clip in memory exactly
+/// as [`predict_take_on`] packs it. Errors about the labels name `labels_origin`.
+pub fn predict_labelled_take_on(
+    device: Device,
+    run: &Path,
+    recording: &Path,
+    labels: &pokenet_annotate::Labels,
+    labels_origin: &Path,
+) -> Result<crate::inference::Prediction, ModelError> {
+    let options = pack_options_of(run)?;
+    let packed = pokenet_corpus::pack_labelled_take(
+        recording,
+        labels,
+        labels_origin,
+        &pokenet_corpus::SplitOptions::default(),
+        &options,
+    )
+    .map_err(|e| ModelError::Corpus(e.to_string()))?;
     predict_sequence_on(device, run, &Sequence::from_clip(&packed.clip))
 }
 

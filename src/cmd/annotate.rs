@@ -136,7 +136,7 @@ pub fn run(annotate: &Annotate) -> anyhow::Result<ExitCode> {
 }
 
 /// The rig: the file given, else the take's own when it was recorded calibrated.
-fn rig_for(recording: &Path, rig: Option<&Path>) -> anyhow::Result<pokenet_geom::Rig> {
+pub(crate) fn rig_for(recording: &Path, rig: Option<&Path>) -> anyhow::Result<pokenet_geom::Rig> {
     if let Some(path) = rig {
         return super::capture::read_rig(path);
     }
@@ -157,7 +157,7 @@ fn rig_for(recording: &Path, rig: Option<&Path>) -> anyhow::Result<pokenet_geom:
 
 /// The object description: the file given, else `OBJECT_ID.object.yaml` in `dir` (default the
 /// recording's folder).
-fn object_for(
+pub(crate) fn object_for(
     recording: &Path,
     object: Option<&Path>,
     dir: Option<&Path>,
@@ -342,7 +342,7 @@ fn labels_text(s: &TakeSummary) -> String {
 }
 
 /// The annotation settings of `--config`, or the defaults.
-fn read_options(path: Option<&Path>) -> anyhow::Result<AnnotateOptions> {
+pub(crate) fn read_options(path: Option<&Path>) -> anyhow::Result<AnnotateOptions> {
     path.map_or_else(
         || Ok(AnnotateOptions::default()),
         |path| super::read_settings(path, "annotation settings"),
