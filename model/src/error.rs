@@ -68,12 +68,12 @@ pub enum ModelError {
         /// burn's message.
         message: String,
     },
-    /// A PNG could not be encoded.
-    #[error("encoding PNG {path}: {message}")]
+    /// A PNG could not be drawn or encoded (`OpenCV`'s message).
+    #[error("drawing PNG {path}: {message}")]
     Png {
         /// The file.
         path: PathBuf,
-        /// The encoder's message.
+        /// `OpenCV`'s message.
         message: String,
     },
 }

@@ -504,10 +504,12 @@ pub fn loss_series(state: &RunState) -> Vec<Series> {
     };
     vec![
         Series {
+            label: "training loss".into(),
             colour: [31, 119, 180],
             points: epochs(&|v| v.total),
         },
         Series {
+            label: "validation loss".into(),
             colour: [255, 127, 14],
             points: state
                 .val_loss
@@ -516,6 +518,7 @@ pub fn loss_series(state: &RunState) -> Vec<Series> {
                 .collect(),
         },
         Series {
+            label: "training axis term".into(),
             colour: [44, 160, 44],
             points: epochs(&|v| v.axis),
         },
