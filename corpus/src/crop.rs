@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::CropOptions;
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 
 use nalgebra::Vector3;
 
@@ -35,25 +35,271 @@ pub struct CropRegion {
 pub struct WallAround {
     /// The wall.
     pub plane: Plane,
-    /// Centre of the rectangle (the seeds' centroid), clip frame.
+    /// Centre of the rectangle (the centre of the object's opening in the wall), clip frame.
     pub centre: Vector3<f64>,
     /// Unit horizontal direction in the wall.
     pub across: Vector3<f64>,
     /// Unit upward direction in the wall.
     pub up: Vector3<f64>,
-    /// Half width and half height of the rectangle with the margin, metres.
+    /// Half width and half height of the rectangle, metres.
     pub half_m: [f64; 2],
 }
 
 impl WallAround {
+    /// Whether a point projects into the rectangle.
+    fn contains(&self, p: &[f32; 3]) -> bool {
+        let q = v3(p) - self.centre;
+        q.dot(&self.across).abs() <= self.half_m[0] && q.dot(&self.up).abs() <= self.half_m[1]
+    }
+
     fn removes(&self, p: &[f32; 3], keep_above_m: f64) -> bool {
         let d = self.plane.distance(p);
         if d > keep_above_m.max(self.plane.band_m(p[2])) {
             return false;
         }
-        let q = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])) - self.centre;
-        q.dot(&self.across).abs() > self.half_m[0] || q.dot(&self.up).abs() > self.half_m[1]
+        !self.contains(p)
     }
+}
+
+fn v3(p: &[f32; 3]) -> Vector3<f64> {
+    Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+}
+
+/// A square cell of a plane, in two directions of the plane.
+type Cell = (i32, i32);
+
+/// Two unit directions spanning the plane of `normal`.
+fn plane_basis(normal: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if normal.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u = normal.cross(&helper).normalize();
+    (u, normal.cross(&u))
+}
+
+fn cell_of(q: &Vector3<f64>, u: &Vector3<f64>, v: &Vector3<f64>, inv: f64) -> Cell {
+    (
+        (q.dot(u) * inv).floor() as i32,
+        (q.dot(v) * inv).floor() as i32,
+    )
+}
+
+/// The points of one cell of a plane near it: their count and summed distance and depth.
+#[derive(Debug, Clone, Copy, Default)]
+struct CellStat {
+    n: u32,
+    sum_d: f64,
+    sum_z: f64,
+}
+
+impl CellStat {
+    fn add(&mut self, d: f64, z: f32) {
+        self.n += 1;
+        self.sum_d += d;
+        self.sum_z += f64::from(z);
+    }
+
+    /// The mean distance of the cell's points from the plane where it stands clearly off it:
+    /// at least three points and a mean beyond three standard errors and half the depth noise
+    /// σ at the cell's depth (the plane's own cells average to about zero).
+    fn off_plane(&self, plane: &Plane) -> Option<f64> {
+        if self.n < 3 {
+            return None;
+        }
+        let n = f64::from(self.n);
+        let z = self.sum_z / n;
+        let mean = self.sum_d / n;
+        let sigma = noise_at(plane, z);
+        (mean.abs() > (3.0 * sigma / n.sqrt()).max(0.5 * sigma)).then_some(mean)
+    }
+}
+
+/// The depth noise σ of a plane's points at depth `z`, at least a millimetre.
+fn noise_at(plane: &Plane, z_m: f64) -> f64 {
+    (plane.noise_per_m2 * z_m * z_m).max(0.001)
+}
+
+/// The cells of a room plane where something stands on it in this frame (their points' mean
+/// distance is clearly above the plane): a thin object lying on its support, the foot of an
+/// object standing on it. There the plane's band shrinks to half the depth noise, so what is
+/// on the plane stays, while the plane's own cells (mean zero) keep the full band.
+fn raised_cells(
+    plane: &Plane,
+    points: &[[f32; 3]],
+    idx: &[usize],
+    cell_m: f64,
+    keep_above_m: f64,
+    band_cap_m: f64,
+) -> HashSet<Cell> {
+    let (u, v) = plane_basis(&plane.normal);
+    let inv = 1.0 / cell_m;
+    let mut cells: HashMap<Cell, CellStat> = HashMap::new();
+    for &i in idx {
+        let p = &points[i];
+        let d = plane.distance(p);
+        let band = keep_above_m.max(plane.band_m(p[2]).min(band_cap_m));
+        if d > -band && d <= 3.0 * band {
+            cells
+                .entry(cell_of(&v3(p), &u, &v, inv))
+                .or_default()
+                .add(d, p[2]);
+        }
+    }
+    cells
+        .into_iter()
+        .filter(|(_, s)| s.off_plane(plane).is_some_and(|m| m > 0.0))
+        .map(|(c, _)| c)
+        .collect()
+}
+
+/// The object's opening in a wall it may be set into, from the first frame: within `half_m`
+/// of `centre` (along the wall's `across` and `up`), the cells whose points stand clearly off
+/// the wall (a frame proud of it, glass and sashes behind it); the largest 8-connected group
+/// of them, which must be partly behind the wall (a recess: the wall has a hole there, where
+/// an object standing in front of a solid wall has nothing behind it). Returns the centre and
+/// the half sizes of the group's rectangle.
+fn opening_in(
+    plane: &Plane,
+    points: &[[f32; 3]],
+    centre: &Vector3<f64>,
+    axes: [&Vector3<f64>; 2],
+    half_m: [f64; 2],
+    cell_m: f64,
+    keep_above_m: f64,
+) -> Option<(Vector3<f64>, [f64; 2])> {
+    let [across, up] = axes;
+    let inv = 1.0 / cell_m;
+    let mut cells: HashMap<Cell, CellStat> = HashMap::new();
+    let mut samples = Vec::new();
+    for p in points {
+        let d = plane.distance(p);
+        let band = keep_above_m.max(plane.band_m(p[2]));
+        if !(-0.5..=3.0 * band).contains(&d) {
+            continue;
+        }
+        let q = v3(p) - centre;
+        let (a, b) = (q.dot(across), q.dot(up));
+        if a.abs() > half_m[0] || b.abs() > half_m[1] {
+            continue;
+        }
+        cells
+            .entry(((a * inv).floor() as i32, (b * inv).floor() as i32))
+            .or_default()
+            .add(d, p[2]);
+        samples.push([a, b, d, f64::from(p[2])]);
+    }
+    let off: HashMap<Cell, (f64, u32)> = cells
+        .iter()
+        .filter_map(|(c, s)| s.off_plane(plane).map(|m| (*c, (m, s.n))))
+        .collect();
+    // The largest group by points (cells visited in a fixed order: deterministic).
+    let mut keys: Vec<Cell> = off.keys().copied().collect();
+    keys.sort_unstable();
+    let mut seen: HashSet<Cell> = HashSet::new();
+    let mut best: Option<(u64, Vec<Cell>)> = None;
+    for start in keys {
+        if !seen.insert(start) {
+            continue;
+        }
+        let mut group = vec![start];
+        let mut k = 0;
+        while k < group.len() {
+            let (x, y) = group[k];
+            k += 1;
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    let c = (x + dx, y + dy);
+                    if off.contains_key(&c) && seen.insert(c) {
+                        group.push(c);
+                    }
+                }
+            }
+        }
+        let points_in: u64 = group.iter().map(|c| u64::from(off[c].1)).sum();
+        if best.as_ref().is_none_or(|(n, _)| points_in > *n) {
+            best = Some((points_in, group));
+        }
+    }
+    let (_, group) = best?;
+    let behind = group.iter().filter(|c| off[*c].0 < 0.0).count();
+    if group.len() < 4 || behind * 10 < group.len() {
+        return None;
+    }
+    let range = |f: fn(&Cell) -> i32| {
+        let lo = group.iter().map(f).min().unwrap_or(0);
+        let hi = group.iter().map(f).max().unwrap_or(0) + 1;
+        (f64::from(lo) * cell_m, f64::from(hi) * cell_m)
+    };
+    let (a0, a1) = range(|c| c.0);
+    let (b0, b1) = range(|c| c.1);
+    // Each side refined to a third of a cell (away from the corners).
+    let (ai, bi) = ((a0 + cell_m, a1 - cell_m), (b0 + cell_m, b1 - cell_m));
+    let a0 = refine_edge(plane, &samples, 0, a0, -1.0, bi, cell_m);
+    let a1 = refine_edge(plane, &samples, 0, a1, 1.0, bi, cell_m);
+    let b0 = refine_edge(plane, &samples, 1, b0, -1.0, ai, cell_m);
+    let b1 = refine_edge(plane, &samples, 1, b1, 1.0, ai, cell_m);
+    Some((
+        centre + across * (0.5 * (a0 + a1)) + up * (0.5 * (b0 + b1)),
+        [0.5 * (a1 - a0), 0.5 * (b1 - b0)],
+    ))
+}
+
+/// One side of an opening's rectangle, refined to a third of a cell: `samples` are `[along
+/// 0, along 1, distance, depth]`, the side runs along axis `1 − axis` within `span` and lies
+/// at `edge`, `outward` pointing out of the rectangle. In strips a third of a cell wide from
+/// three cells inside to the edge, the new edge is the outer side of the outermost strip that
+/// stands clearly off the wall (as a cell does, [`CellStat::off_plane`]).
+fn refine_edge(
+    plane: &Plane,
+    samples: &[[f64; 4]],
+    axis: usize,
+    edge: f64,
+    outward: f64,
+    span: (f64, f64),
+    cell_m: f64,
+) -> f64 {
+    const STRIPS: usize = 9;
+    let width = cell_m / 3.0;
+    let mut strips = [CellStat::default(); STRIPS];
+    for s in samples {
+        let other = s[1 - axis];
+        if other < span.0 || other > span.1 {
+            continue;
+        }
+        let inward = (edge - s[axis]) * outward.signum();
+        if !(0.0..3.0 * cell_m).contains(&inward) {
+            continue;
+        }
+        let k = ((inward / width) as usize).min(STRIPS - 1);
+        strips[k].add(s[2], s[3] as f32);
+    }
+    // Strip 0 is the outermost.
+    (0..STRIPS)
+        .find(|&k| strips[k].off_plane(plane).is_some())
+        .map_or(edge, |k| edge - k as f64 * width * outward.signum())
+}
+
+/// Whether a room plane keeps a point: beyond its band (see [`CropRegion::plan`]), which
+/// shrinks to half the depth noise in the plane's raised cells (`raised`, where computed).
+fn plane_keeps(
+    pl: &Plane,
+    raised: Option<(&HashSet<Cell>, f64)>,
+    p: &[f32; 3],
+    keep_above_m: f64,
+    band_cap_m: f64,
+) -> bool {
+    let d = pl.distance(p);
+    if d > keep_above_m.max(pl.band_m(p[2]).min(band_cap_m)) {
+        return true;
+    }
+    let Some((raised, cell_m)) = raised.filter(|(r, _)| !r.is_empty()) else {
+        return false;
+    };
+    let (u, v) = plane_basis(&pl.normal);
+    d > 0.5 * noise_at(pl, f64::from(p[2]))
+        && raised.contains(&cell_of(&v3(p), &u, &v, 1.0 / cell_m))
 }
 
 fn keeps(
@@ -65,7 +311,7 @@ fn keeps(
 ) -> bool {
     planes
         .iter()
-        .all(|pl| pl.distance(p) > keep_above_m.max(pl.band_m(p[2]).min(band_cap_m)))
+        .all(|pl| plane_keeps(pl, None, p, keep_above_m, band_cap_m))
         && walls.iter().all(|w| !w.removes(p, keep_above_m))
 }
 
@@ -149,16 +395,75 @@ impl CropRegion {
                 .map(|s| found.plane.distance(s))
                 .fold(f64::INFINITY, f64::min);
             let faces_up = -found.plane.normal.y > std::f64::consts::FRAC_1_SQRT_2;
+            // A plane mostly inside the opening of a wall the object is set into is the
+            // object's (a pane, a sash), never the room's.
+            let inliers: Vec<&[f32; 3]> = pts
+                .iter()
+                .filter(|p| found.plane.distance(p).abs() < options.plane_distance_m)
+                .collect();
+            let in_opening = inliers
+                .iter()
+                .filter(|p| walls_around.iter().any(|w: &WallAround| w.contains(p)))
+                .count();
+            if 2 * in_opening > inliers.len() {
+                pts.retain(|p| found.plane.distance(p).abs() >= options.plane_distance_m);
+                continue;
+            }
             let object_in_front = if faces_up {
                 clearance > -options.plane_distance_m
             } else {
                 clearance > options.margin_m
             };
-            let room = object_in_front && (wide || behind < 0.03);
-            // A wall the object is set into (seeds within the margin of it): only what lies
-            // outside the object's width × height around the seeds is the wall.
-            let set_into =
-                !faces_up && wide && behind < 0.15 && clearance.abs() <= options.margin_m;
+            // A wall the object may be set into (seeds within the margin of it): where the
+            // first frame shows an opening in it (see `opening_in`), only what lies outside
+            // the opening's rectangle is the wall.
+            let opening =
+                if !faces_up && wide && behind < 0.15 && clearance.abs() <= options.margin_m {
+                    let n = found.plane.normal;
+                    let up = -Vector3::y();
+                    let up = (up - n * n.dot(&up)).normalize();
+                    let across = n.cross(&up);
+                    let c = v3(&centre);
+                    // Seeds lie on the object: its opening is within its size of their centre.
+                    opening_in(
+                        &found.plane,
+                        &inside,
+                        &c,
+                        [&across, &up],
+                        [size_m[0] + options.margin_m, size_m[2] + options.margin_m],
+                        options.surface_cell_m,
+                        options.plane_keep_above_m,
+                    )
+                    .map(|(centre, half_m)| WallAround {
+                        plane: found.plane,
+                        centre,
+                        across,
+                        up,
+                        half_m,
+                    })
+                } else {
+                    None
+                };
+            // A wide wall with nothing seen behind it and no seed behind it is the room's even
+            // where the object stands within the margin of it (a bin against the wall).
+            // An upward plane just above a support already found (by less than the object's
+            // smallest side and the margin) is the top of a thin object lying on it: nothing is
+            // seen far below it, and the support's noise spreads its inliers wide. Not the
+            // room's.
+            let lying_on_support = faces_up
+                && planes.iter().any(|q: &Plane| {
+                    let above = found.plane.offset - q.offset;
+                    q.normal.dot(&found.plane.normal) > 0.98
+                        && above > 0.0
+                        && above < extent_m[2] + options.margin_m
+                });
+            let room = opening.is_none()
+                && !lying_on_support
+                && ((object_in_front && (wide || behind < 0.03))
+                    || (!faces_up
+                        && wide
+                        && behind < 0.03
+                        && clearance > -options.plane_distance_m));
             if room {
                 planes.push(found.plane);
                 pts.retain(|p| {
@@ -170,26 +475,11 @@ impl CropRegion {
                         band_cap_m,
                     )
                 });
-            } else if set_into {
-                let n = found.plane.normal;
-                let up = -Vector3::y();
-                let up = (up - n * n.dot(&up)).normalize();
-                let c = Vector3::new(
-                    f64::from(centre[0]),
-                    f64::from(centre[1]),
-                    f64::from(centre[2]),
-                );
-                let wall = WallAround {
-                    plane: found.plane,
-                    centre: c,
-                    across: n.cross(&up),
-                    up,
-                    half_m: [
-                        size_m[0] / 2.0 + options.margin_m,
-                        size_m[2] / 2.0 + options.margin_m,
-                    ],
-                };
-                pts.retain(|p| !wall.removes(p, options.plane_keep_above_m));
+            } else if let Some(wall) = opening {
+                pts.retain(|p| {
+                    !wall.removes(p, options.plane_keep_above_m)
+                        && wall.plane.distance(p).abs() >= options.plane_distance_m
+                });
                 walls_around.push(wall);
             } else {
                 pts.retain(|p| found.plane.distance(p).abs() >= options.plane_distance_m);
@@ -197,7 +487,7 @@ impl CropRegion {
         }
         // The support seen at a grazing angle is too small to come first: where no room plane
         // faces up, one more search among upward planes only (within 30° of up), below every
-        // seed and wider than the object.
+        // seed.
         let up = |p: &Plane| -p.normal.y > 0.866;
         if !planes.iter().any(up)
             && let Some(found) = find_plane(
@@ -212,9 +502,19 @@ impl CropRegion {
                 .iter()
                 .map(|s| found.plane.distance(s))
                 .fold(f64::INFINITY, f64::min);
+            let behind = all
+                .iter()
+                .filter(|p| found.plane.distance(p) < -(options.plane_distance_m + 0.03))
+                .count() as f64
+                / all.len().max(1) as f64;
+            // As a room plane of the first search: wider than the object could be or with
+            // nothing seen behind (below) it — the floor far below a window — but never with
+            // most of the region below it (the object's own top, a seed on it).
+            let wide = found.extent_m[0] > extent_m[0] + 2.0 * options.margin_m;
             if found.inliers >= 200
                 && clearance > -options.plane_distance_m
-                && found.extent_m[0] > extent_m[0] + 2.0 * options.margin_m
+                && (wide || behind < 0.03)
+                && behind < 0.5
             {
                 planes.push(found.plane);
             }
@@ -268,14 +568,20 @@ impl CropRegion {
             .collect();
         counts.in_region = idx.len();
         let cap = self.band_cap_m(options);
+        let keep_above = options.plane_keep_above_m;
+        let cell_m = options.surface_cell_m;
+        let raised: Vec<HashSet<Cell>> = self
+            .planes
+            .iter()
+            .map(|pl| raised_cells(pl, points, &idx, cell_m, keep_above, cap))
+            .collect();
         idx.retain(|&i| {
-            keeps(
-                &self.planes,
-                &self.walls_around,
-                &points[i],
-                options.plane_keep_above_m,
-                cap,
-            )
+            let p = &points[i];
+            self.planes
+                .iter()
+                .zip(&raised)
+                .all(|(pl, r)| plane_keeps(pl, Some((r, cell_m)), p, keep_above, cap))
+                && self.walls_around.iter().all(|w| !w.removes(p, keep_above))
         });
         counts.after_planes = idx.len();
         let sub: Vec<[f32; 3]> = idx.iter().map(|&i| points[i]).collect();
@@ -467,7 +773,18 @@ mod tests {
         assert_eq!(counts.kept, kept.len());
         let count = |w: u8| kept.iter().filter(|&&i| what[i] == w).count();
         let total = |w: u8| what.iter().filter(|&&x| x == w).count();
-        assert_eq!(count(0), 0, "room points kept");
+        // The floor's cells at the box's foot are raised (the box stands there): a few floor
+        // points there stay.
+        let floor_kept = kept
+            .iter()
+            .filter(|&&i| what[i] == 0 && points[i][1] > 0.78)
+            .count();
+        assert!(
+            count(0) == floor_kept && floor_kept * 200 < kept.len(),
+            "room points kept: {} ({floor_kept} of the floor) of {}",
+            count(0),
+            kept.len()
+        );
         assert_eq!(count(3), 0, "stray points kept");
         assert!(
             count(1) as f64 > 0.97 * total(1) as f64,
@@ -476,5 +793,141 @@ mod tests {
             total(1)
         );
         assert_eq!(count(2), total(2), "the hand near the object stays");
+    }
+
+    /// Depth noise of about σ = `k` z² (a sum of uniforms, roughly Gaussian).
+    fn depth_noise(rng: &mut ChaCha8Rng, k: f32, z: f32) -> f32 {
+        let u: f32 = (0..4).map(|_| rng.random_range(-1.0..1.0f32)).sum();
+        u * 0.866 * k * z * z
+    }
+
+    /// Share of kept points on `object` (or on what `also` accepts) and share of the object's
+    /// points kept.
+    fn scores(kept: &[usize], what: &[u8], object: u8, also: u8) -> (f64, f64) {
+        let on = kept
+            .iter()
+            .filter(|&&i| what[i] == object || what[i] == also)
+            .count();
+        let obj_kept = kept.iter().filter(|&&i| what[i] == object).count();
+        let total = what.iter().filter(|&&w| w == object).count();
+        (
+            on as f64 / kept.len().max(1) as f64,
+            obj_kept as f64 / total.max(1) as f64,
+        )
+    }
+
+    /// A window set into a wall facing the camera 2 m away: the wall with an opening of
+    /// 1.0 × 0.9 m whose centre is 0.6 m above the sill's height, a frame 6 cm wide standing
+    /// 2 cm proud of the wall, glass 5 cm behind it. The object's size is its height above the
+    /// floor (as the virtual lab writes it), twice the window's, and the joint's anchor is off
+    /// the window's centre. Returns the points and what each is (0 wall, 1 window).
+    fn window_scene(seed: u64) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (cx, cy, half) = (0.1f32, -0.1f32, [0.5f32, 0.45f32]);
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        for i in 0..300 {
+            for j in 0..240 {
+                let x = -1.5 + i as f32 * 0.01 + rng.random_range(0.0..0.01f32);
+                let y = -1.2 + j as f32 * 0.01 + rng.random_range(0.0..0.01f32);
+                let (ax, ay) = ((x - cx).abs(), (y - cy).abs());
+                let (z, w) = if ax > half[0] || ay > half[1] {
+                    (2.0, 0)
+                } else if ax > half[0] - 0.06 || ay > half[1] - 0.06 {
+                    (1.98, 1)
+                } else {
+                    (2.05, 1)
+                };
+                p.push([x, y, z + depth_noise(&mut rng, 0.002, z)]);
+                what.push(w);
+            }
+        }
+        (p, what)
+    }
+
+    #[test]
+    fn a_window_set_into_a_wall_keeps_its_frame_and_not_the_wall_around_it() {
+        let (points, what) = window_scene(7);
+        let options = CropOptions::default();
+        // A sliding sash's anchor: on the window, 0.25 m right of and 0.2 m above its centre.
+        let seeds = [[0.35f32, -0.3, 2.03]];
+        let region = CropRegion::plan(&seeds, [1.0, 0.15, 1.9], &points, &options);
+        assert_eq!(region.walls_around.len(), 1, "{:?}", region.walls_around);
+        let wall = &region.walls_around[0];
+        // The rectangle is the opening's, centred on the window, not on the anchor.
+        let c = [wall.centre.x, wall.centre.y];
+        assert!(
+            (c[0] - 0.1).abs() < 0.02 && (c[1] + 0.1).abs() < 0.02,
+            "centre {c:?}"
+        );
+        assert!(
+            (wall.half_m[0] - 0.5).abs() < 0.025 && (wall.half_m[1] - 0.45).abs() < 0.025,
+            "half sizes {:?}",
+            wall.half_m
+        );
+        let (kept, _) = region.crop(&points, &options);
+        let (precision, recall) = scores(&kept, &what, 1, 1);
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(recall >= 0.95, "recall {recall:.3}");
+    }
+
+    /// A closed laptop (0.36 × 0.25 m, 2.5 cm thick, thinner than the table's noise band of
+    /// 2.5σ) lying on a table seen from above and in front, a wall behind, depth noise about
+    /// 1 cm at 1.8 m. Returns the points and what each is (0 room, 1 laptop).
+    fn laptop_scene(seed: u64) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (table_y, top_y) = (0.6f32, 0.575f32);
+        let inside = |x: f32, z: f32| x.abs() < 0.18 && z > 1.7 && z < 1.95;
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        for _ in 0..40000 {
+            let (x, z) = (
+                rng.random_range(-1.0..1.0f32),
+                rng.random_range(1.2..2.4f32),
+            );
+            if inside(x, z) {
+                p.push([x, top_y + depth_noise(&mut rng, 0.003, z), z]);
+                what.push(1);
+            } else {
+                p.push([x, table_y + depth_noise(&mut rng, 0.003, z), z]);
+                what.push(0);
+            }
+        }
+        // Its front face (2.5 cm high) and the wall behind the table.
+        for _ in 0..600 {
+            let (x, y) = (
+                rng.random_range(-0.18..0.18f32),
+                rng.random_range(top_y..table_y),
+            );
+            p.push([x, y, 1.7 + depth_noise(&mut rng, 0.003, 1.7)]);
+            what.push(1);
+        }
+        for _ in 0..30000 {
+            let (x, y) = (
+                rng.random_range(-1.0..1.0f32),
+                rng.random_range(-0.6..0.6f32),
+            );
+            p.push([x, y, 2.45 + depth_noise(&mut rng, 0.003, 2.45)]);
+            what.push(0);
+        }
+        (p, what)
+    }
+
+    #[test]
+    fn a_thin_object_lying_on_its_support_is_not_taken_for_the_support() {
+        let (points, what) = laptop_scene(3);
+        let options = CropOptions::default();
+        // The hinge along the laptop's back edge.
+        let seeds = [[0.0f32, 0.575, 1.95]];
+        let region = CropRegion::plan(&seeds, [0.36, 0.25, 0.025], &points, &options);
+        assert!(
+            region.planes.iter().any(|p| -p.normal.y > 0.9),
+            "the table is a room plane: {:?}",
+            region.planes
+        );
+        let (kept, _) = region.crop(&points, &options);
+        let (precision, recall) = scores(&kept, &what, 1, 1);
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(recall >= 0.9, "recall {recall:.3}");
     }
 }

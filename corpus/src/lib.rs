@@ -33,8 +33,13 @@
 //!    the first frame classified as the room's (the support facing up with the object on it, or
 //!    a wall with the object at least the margin in front; wider than the object could be or
 //!    with nothing seen behind them) and removed with everything behind them, with a band that
-//!    grows with the depth noise (σ ∝ z², measured on the plane); a wall the object is set into
-//!    keeps the object's width × height; isolated points removed (voxel neighbourhood count);
+//!    grows with the depth noise (σ ∝ z², measured on the plane) and shrinks to σ/2 in a frame's
+//!    cells of the plane (`surface_cell_m`) whose points' mean stands clearly above it (a thin
+//!    object lying on its support); an upward plane just above a support is the top of an
+//!    object lying on it, a plane inside an opening the object's; a wall the object is set into
+//!    (the first frame's cells off the wall form a group partly behind it: an opening) keeps
+//!    the opening's rectangle, its sides refined to a third of a cell; isolated points removed
+//!    (voxel neighbourhood count);
 //!    connected clusters at a seed or on the first frame's object voxels kept, and clusters of
 //!    some size whose centre is inside the object's box plus the margin (the hand and arm).
 //! 5. **Points** ([`sample_points`]): N per frame, uniform without replacement (every point

@@ -28,6 +28,9 @@ pub struct CropOptions {
     pub min_cluster_points: usize,
     /// Object extent used where the object description has no `size_m`, metres.
     pub default_extent_m: f64,
+    /// Side of the square cells in which a room plane's surface is told from what stands on
+    /// it or is set into it (the mean distance of a cell's points from the plane), metres.
+    pub surface_cell_m: f64,
 }
 
 impl Default for CropOptions {
@@ -44,6 +47,7 @@ impl Default for CropOptions {
             min_neighbours: 6,
             min_cluster_points: 200,
             default_extent_m: 1.0,
+            surface_cell_m: 0.03,
         }
     }
 }
@@ -89,6 +93,7 @@ impl PackOptions {
         }
         let c = &self.crop;
         if !(c.voxel_m > 0.0
+            && c.surface_cell_m > 0.0
             && c.plane_distance_m > 0.0
             && c.margin_m >= 0.0
             && c.max_depth_m > c.min_depth_m)
