@@ -56,8 +56,32 @@ fn main() {
                     }
                 }
                 let kept_min = p.report.counts.iter().map(|c| c.kept).min().unwrap_or(0);
+                // Recorded gravity against the truth's (the world's −z in the depth camera).
+                let gravity = p
+                    .clip
+                    .meta
+                    .extra
+                    .get(pokenet_corpus::GRAVITY_KEY)
+                    .and_then(|g| serde_json::from_str::<[f64; 3]>(g).ok())
+                    .map_or_else(
+                        || "gravity -".to_owned(),
+                        |g| {
+                            let truth = pokenet_sim::GroundTruth::load(&pokenet_sim::truth_path(
+                                &source.recording,
+                            ))
+                            .unwrap();
+                            let cam = truth.rig.camera("cam0_depth").unwrap();
+                            let world_from_camera =
+                                *(truth.world_from_rig * cam.camera_from_rig.inverse()).isometry();
+                            let t = world_from_camera.inverse() * -nalgebra::Vector3::z();
+                            format!(
+                                "gravity {:.2}°",
+                                nalgebra::Vector3::from(g).angle(&t).to_degrees()
+                            )
+                        },
+                    );
                 println!(
-                    "{:28} precision {:5.1} %  recall {:5.1} %  hand {:6}  kept_min {kept_min:6}  planes {}  {:.2} s",
+                    "{:28} precision {:5.1} %  recall {:5.1} %  hand {:6}  kept_min {kept_min:6}  planes {}  {gravity}  {:.2} s",
                     stem.to_string_lossy(),
                     q.precision() * 100.0,
                     q.recall() * 100.0,

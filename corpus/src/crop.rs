@@ -539,6 +539,26 @@ impl CropRegion {
         region
     }
 
+    /// Gravity's direction in the clip frame from the support (a room plane facing up): minus
+    /// its normal. Of several, the one nearest below the seeds' centre (the one the object
+    /// stands on). `None` where no support was found (a window in a wall, a support out of
+    /// view).
+    #[must_use]
+    pub fn gravity(&self) -> Option<Vector3<f64>> {
+        let c = self.centre;
+        self.planes
+            .iter()
+            .filter(|p| -p.normal.y > std::f64::consts::FRAC_1_SQRT_2)
+            .min_by(|a, b| {
+                let key = |p: &Plane| {
+                    let d = p.distance(&c);
+                    if d >= 0.0 { d } else { f64::INFINITY }
+                };
+                key(a).total_cmp(&key(b))
+            })
+            .map(|p| -p.normal)
+    }
+
     /// The widest band a room plane takes away: three quarters of the object's smallest side
     /// (a thin object on its support keeps its top).
     fn band_cap_m(&self, options: &CropOptions) -> f64 {
@@ -769,6 +789,9 @@ mod tests {
             "floor and wall: {:?}",
             region.planes
         );
+        // Gravity from the floor (y = 0.8 m, level): the camera's +y.
+        let g = region.gravity().expect("a support");
+        assert!(g.dot(&Vector3::y()) > 0.9999, "gravity {g:?}");
         let (kept, counts) = region.crop(&points, &options);
         assert_eq!(counts.kept, kept.len());
         let count = |w: u8| kept.iter().filter(|&&i| what[i] == w).count();
@@ -929,5 +952,25 @@ mod tests {
         let (precision, recall) = scores(&kept, &what, 1, 1);
         assert!(precision >= 0.95, "precision {precision:.3}");
         assert!(recall >= 0.9, "recall {recall:.3}");
+    }
+
+    #[test]
+    fn gravity_is_the_support_normal_for_a_pitched_camera() {
+        // The first scene seen by a camera pitched 25° down: every point rotated about x.
+        let r = nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), 25f64.to_radians());
+        let turn = |p: &[f32; 3]| {
+            let q = r * v3(p);
+            [q.x as f32, q.y as f32, q.z as f32]
+        };
+        let (points, _) = scene(4);
+        let points: Vec<[f32; 3]> = points.iter().map(turn).collect();
+        let seeds = [turn(&[-0.25, 0.65, 1.4])];
+        let region = CropRegion::plan(&seeds, [0.5, 0.4, 0.3], &points, &CropOptions::default());
+        let g = region.gravity().expect("a support");
+        let truth = r * Vector3::y();
+        assert!(
+            g.angle(&truth).to_degrees() < 0.5,
+            "gravity {g:?}, truth {truth:?}"
+        );
     }
 }

@@ -105,5 +105,9 @@ pub use stats::{CategoryStats, Stats, stats};
 pub use truth::{CropQuality, check_against_truth, crop_quality, labels_from_truth};
 pub use verify::{Problem, VerifyReport, verify};
 
+/// The clip metadata key of gravity's direction in the clip frame (a JSON array of three
+/// numbers, a unit vector; optional: see `FORMAT.md`).
+pub const GRAVITY_KEY: &str = "gravity_in_clip";
+
 /// The program name and version written into clips and manifests.
 pub const SOFTWARE: &str = concat!("pokenet ", env!("CARGO_PKG_VERSION"));

@@ -381,6 +381,13 @@ fn pack_with_labels(
     ] {
         extra.insert(k.to_owned(), v);
     }
+    if let Some(g) = region.gravity() {
+        extra.insert(
+            crate::GRAVITY_KEY.into(),
+            format!("[{:.6},{:.6},{:.6}]", g.x, g.y, g.z),
+        );
+        extra.insert("gravity_source".into(), "support plane".into());
+    }
     let clip = Clip {
         meta: ClipMeta {
             clip_id: clip_id.clone(),

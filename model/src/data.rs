@@ -418,6 +418,35 @@ pub(crate) mod tests {
         again.augment(&a, &mut rng_for(7, 0, 0));
         assert_eq!(again, aug);
     }
+
+    #[test]
+    fn augmentation_rotates_about_the_clips_gravity_where_it_has_one() {
+        // A camera pitched 30° down: gravity is +y turned about x.
+        let (s, c) = 30f32.to_radians().sin_cos();
+        let g = [0.0, c, -s];
+        let mut seq = sequence("a", 3, 64, 4);
+        seq.gravity = Some(g);
+        let config = PokeNetConfig::small().with_points(64).with_frames(3);
+        let plain = seq.to_sample(&config, None).unwrap();
+        assert_eq!(plain.gravity, Some(g));
+        let mut aug = plain.clone();
+        let a = AugmentConfig {
+            dropout: 0.0,
+            jitter: 0.0,
+            ..AugmentConfig::default()
+        };
+        aug.augment(&a, &mut rng_for(7, 0, 0));
+        let scale = plain.normalisation.scale_m / aug.normalisation.scale_m;
+        let dot = |p: [f32; 3], q: [f32; 3]| p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
+        let mut y_moved = 0.0f32;
+        for (p0, p1) in plain.frames[0].iter().zip(&aug.frames[0]) {
+            // Heights along the clip's gravity only scale ...
+            assert!((dot(*p0, g) * scale - dot(*p1, g)).abs() < 1e-5);
+            y_moved = y_moved.max((p0[1] * scale - p1[1]).abs());
+        }
+        // ... and the camera's y is not the axis.
+        assert!(y_moved > 1e-2, "{y_moved}");
+    }
 }
 
 /// A batch of samples as network input and loss targets.
