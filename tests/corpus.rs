@@ -4,6 +4,8 @@
 //!
 //! - pack → read: the clip files hold what `pack_take` made, labels moved to the clip's zero;
 //! - export `--format official` → an independent reader of PCD and `meta.json` → the same values;
+//! - `Open3D`, where installed, reads every exported PCD file to the same points
+//!   (`corpus/python/check_pcd_open3d.py`);
 //! - the Python reader (numpy alone, `corpus/python/load_clip.py`) sees the same sums;
 //! - `verify` catches one flipped byte in a clip and a missing file;
 //! - a killed pack resumes to a corpus identical to one uninterrupted run, and shards merged
@@ -309,6 +311,30 @@ fn pack_read_export_and_python_agree() {
                 );
             }
         }
+    }
+
+    // A third-party PCD reader, Open3D, where installed (`pip install open3d`; not in CI:
+    // about 0.9 GB): every exported frame read back bit for bit.
+    let open3d = Path::new(env!("CARGO_MANIFEST_DIR")).join("corpus/python/check_pcd_open3d.py");
+    let out = Command::new("python3")
+        .arg(&open3d)
+        .arg(&official)
+        .arg(&corpus)
+        .output()
+        .expect("python3 runs");
+    if out.status.code() == Some(2) {
+        println!("skipped the Open3D check of the PCD files: open3d is not installed");
+    } else {
+        assert!(
+            out.status.success(),
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let o3d: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(o3d["files"], 16, "{o3d}");
+        assert_eq!(o3d["points"], 16 * 512, "{o3d}");
+        println!("Open3D read the PCD files: {o3d}");
     }
 
     // Python with numpy alone (and the safetensors package where installed).
