@@ -444,6 +444,10 @@ impl CropRegion {
                 } else {
                     None
                 };
+            // A wall is wide, or has next to nothing seen behind it; a wide one with much of the
+            // region behind it (15 %, as for an opening) is not a wall but something standing
+            // beside the object, which reaches behind its plane (a cabinet's side next to a
+            // microwave): taken for the room, it would cut the object's far part away.
             // A wide wall with nothing seen behind it and no seed behind it is the room's even
             // where the object stands within the margin of it (a bin against the wall).
             // An upward plane just above a support already found (by less than the object's
@@ -459,7 +463,7 @@ impl CropRegion {
                 });
             let room = opening.is_none()
                 && !lying_on_support
-                && ((object_in_front && (wide || behind < 0.03))
+                && ((object_in_front && ((wide && (faces_up || behind < 0.15)) || behind < 0.03))
                     || (!faces_up
                         && wide
                         && behind < 0.03
@@ -667,14 +671,20 @@ impl CropRegion {
                 }
             }
         }
+        // Each cluster's span across the image (x) and its lowest point's height (y down).
+        let mut span = vec![[f32::INFINITY, f32::NEG_INFINITY]; sizes.len()];
+        for (p, &c) in sub.iter().zip(&of) {
+            let s = &mut span[c as usize];
+            s[0] = s[0].min(p[0]);
+            s[1] = s[1].max(p[0]);
+        }
         let m = options.margin_m.max(0.5 * self.extent_m[0]) as f32;
         let near: Vec<bool> = (0..sizes.len())
             .map(|c| {
+                let mean = |k: usize| (sums[c][k] / sizes[c] as f64) as f32;
                 sizes[c] >= options.min_cluster_points
-                    && (0..3).all(|k| {
-                        let x = (sums[c][k] / sizes[c] as f64) as f32;
-                        x > lo[k] - m && x < hi[k] + m
-                    })
+                    && (0..3).all(|k| mean(k) > lo[k] - m && mean(k) < hi[k] + m)
+                    && !support_edge(span[c], mean(1), [lo[0], hi[0]], hi[1])
             })
             .collect();
         let mut kept = Vec::new();
@@ -689,6 +699,16 @@ impl CropRegion {
         counts.kept = kept.len();
         (kept, is_object, counts)
     }
+}
+
+/// Whether a cluster near the object is the edge of its support seen edge-on (the support's
+/// top hidden or at a grazing angle, so no support plane was found): a cluster reaching beyond
+/// the object's clusters on both sides across the image (`span` against `object_span`, x in
+/// metres) with its centroid (`mean_y`) below the object's lowest point (`object_bottom_y`; y
+/// is down, cameras stand upright). A hand or an arm comes in from one side; what runs past
+/// the object on both sides under it is what it stands on.
+fn support_edge(span: [f32; 2], mean_y: f32, object_span: [f32; 2], object_bottom_y: f32) -> bool {
+    span[0] < object_span[0] && span[1] > object_span[1] && mean_y > object_bottom_y
 }
 
 /// Seeds from joint anchors (metres, clip frame).
@@ -952,6 +972,109 @@ mod tests {
         let (precision, recall) = scores(&kept, &what, 1, 1);
         assert!(precision >= 0.95, "precision {precision:.3}");
         assert!(recall >= 0.9, "recall {recall:.3}");
+    }
+
+    /// A box (0.48 × 0.34 m face, 0.33 m deep) on a table whose top the camera sees edge-on:
+    /// of the table only its front edge shows, a strip 4 cm high and 1.3 m wide, 20 cm in front
+    /// of the box and just below its bottom, so no support plane can be found; a wall behind,
+    /// and a hand coming in from the right. Returns the points and what each is (0 room,
+    /// 1 box, 2 hand).
+    fn table_edge_scene(seed: u64) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        let mut grid = |x0: f32, x1: f32, y0: f32, y1: f32, z: f32, w: u8, p: &mut Vec<_>| {
+            let (nx, ny) = (((x1 - x0) / 0.005) as i32, ((y1 - y0) / 0.005) as i32);
+            for i in 0..nx {
+                for j in 0..ny {
+                    let x = x0 + (i as f32 + rng.random_range(0.0..1.0f32)) * 0.005;
+                    let y = y0 + (j as f32 + rng.random_range(0.0..1.0f32)) * 0.005;
+                    let zz = z + depth_noise(&mut rng, 0.003, z);
+                    // The box hides the wall behind it, the strip the box's foot.
+                    if w == 0 && z > 2.0 && (-0.2..0.28).contains(&x) && y < 0.15 {
+                        continue;
+                    }
+                    p.push([x, y, zz]);
+                    what.push(w);
+                }
+            }
+        };
+        grid(-1.2, 1.2, -0.9, 0.9, 2.1, 0, &mut p);
+        grid(-0.65, 0.65, 0.15, 0.19, 1.42, 0, &mut p);
+        grid(-0.2, 0.28, -0.18, 0.15, 1.62, 1, &mut p);
+        grid(0.33, 0.45, -0.12, -0.04, 1.56, 2, &mut p);
+        (p, what)
+    }
+
+    #[test]
+    fn a_support_seen_edge_on_is_not_kept_as_a_hand() {
+        let (points, what) = table_edge_scene(5);
+        let options = CropOptions::default();
+        // The lid's hinge along the box's back top edge.
+        let seeds = [[0.04f32, -0.18, 1.95]];
+        let region = CropRegion::plan(&seeds, [0.48, 0.34, 0.33], &points, &options);
+        assert!(
+            !region.planes.iter().any(|p| -p.normal.y > 0.9),
+            "no support plane to find: {:?}",
+            region.planes
+        );
+        let (kept, _) = region.crop(&points, &options);
+        let (precision, recall) = scores(&kept, &what, 1, 2);
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(recall >= 0.95, "recall {recall:.3}");
+        let hand = kept.iter().filter(|&&i| what[i] == 2).count();
+        let total = what.iter().filter(|&&w| w == 2).count();
+        assert_eq!(hand, total, "the hand from one side stays");
+    }
+
+    /// A box 0.5 m deep whose near face is 1.3 m from the camera, and beside it, 20 cm to its
+    /// left, a tall panel facing the camera at 1.5 m (a cabinet's side), the room's wall at
+    /// 2 m: the panel is wide like a wall, with the seed in front of it, but the box's side
+    /// and the wall lie on behind its plane. Returns the points and what each is (0 room,
+    /// 1 box).
+    fn panel_beside_scene(seed: u64) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        let step = 0.006;
+        let mut add = |a0: f32, a1: f32, b0: f32, b1: f32, f: &dyn Fn(f32, f32) -> [f32; 3], w| {
+            for i in 0..((a1 - a0) / step) as i32 {
+                for j in 0..((b1 - b0) / step) as i32 {
+                    let a = a0 + (i as f32 + rng.random_range(0.0..1.0f32)) * step;
+                    let b = b0 + (j as f32 + rng.random_range(0.0..1.0f32)) * step;
+                    let mut q = f(a, b);
+                    q[2] += depth_noise(&mut rng, 0.003, q[2]);
+                    p.push(q);
+                    what.push(w);
+                }
+            }
+        };
+        add(-1.2, -0.1, -0.9, 0.9, &|x, y| [x, y, 1.5], 0);
+        // The room's wall behind, where neither the panel nor the box hides it.
+        let wall = |x, y| [x, y, 2.0];
+        add(-0.1, 0.05, -0.9, 0.9, &wall, 0);
+        add(0.75, 1.2, -0.9, 0.9, &wall, 0);
+        add(0.05, 0.75, -0.9, -0.25, &wall, 0);
+        add(0.05, 0.75, 0.25, 0.9, &wall, 0);
+        add(0.1, 0.6, -0.2, 0.2, &|x, y| [x, y, 1.3], 1);
+        add(1.3, 1.8, -0.2, 0.2, &|z, y| [0.1, y, z], 1);
+        (p, what)
+    }
+
+    #[test]
+    fn a_wide_plane_with_the_object_reaching_behind_it_is_not_a_wall() {
+        let (points, what) = panel_beside_scene(6);
+        let options = CropOptions::default();
+        let seeds = [[0.35f32, 0.0, 1.3]];
+        let region = CropRegion::plan(&seeds, [0.5, 0.4, 0.5], &points, &options);
+        let (kept, _) = region.crop(&points, &options);
+        let (precision, recall) = scores(&kept, &what, 1, 1);
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(
+            recall >= 0.95,
+            "recall {recall:.3}: planes {:?}",
+            region.planes
+        );
     }
 
     #[test]

@@ -32,7 +32,8 @@
 //!    diagonal (`size_m` of the object description) plus the margin as radius; RANSAC planes of
 //!    the first frame classified as the room's (the support facing up with the object on it, or
 //!    a wall with the object at least the margin in front; wider than the object could be or
-//!    with nothing seen behind them) and removed with everything behind them, with a band that
+//!    with nothing seen behind them, and a wall never with 15 % of the region behind it: that
+//!    is something standing beside the object, which reaches behind its plane) and removed with everything behind them, with a band that
 //!    grows with the depth noise (σ ∝ z², measured on the plane) and shrinks to σ/2 in a frame's
 //!    cells of the plane (`surface_cell_m`) whose points' mean stands clearly above it (a thin
 //!    object lying on its support); an upward plane just above a support is the top of an
@@ -41,7 +42,9 @@
 //!    the opening's rectangle, its sides refined to a third of a cell; isolated points removed
 //!    (voxel neighbourhood count);
 //!    connected clusters at a seed or on the first frame's object voxels kept, and clusters of
-//!    some size whose centre is inside the object's box plus the margin (the hand and arm).
+//!    some size whose centre is inside the object's box plus the margin (the hand and arm),
+//!    except one reaching past the object on both sides across the image with its centre
+//!    below the object's lowest point (the support's edge seen edge-on, its top hidden).
 //! 5. **Points** ([`sample_points`]): N per frame, uniform without replacement (every point
 //!    once and repeats when fewer), `ChaCha8` seeded by SHA-256 of the seed, clip id and frame.
 //! 6. **Labels in the clip frame**: axes and anchors as labelled (the labels are in the depth
