@@ -128,6 +128,20 @@ impl Aabb {
     }
 }
 
+/// The inner side of a door's sticker face: the same rectangle on the door's back, `thickness_m`
+/// behind its front, facing the other way (what the cameras see once the door is open).
+fn inner_face(front: &StickerFace, thickness_m: f64, weight: f64) -> StickerFace {
+    let normal = front.normal();
+    StickerFace {
+        center: front.center - normal * thickness_m,
+        right: -front.right,
+        up: front.up,
+        half_right: front.half_right,
+        half_up: front.half_up,
+        weight,
+    }
+}
+
 /// Colours of one instance.
 struct Palette {
     body: Material,
@@ -449,6 +463,7 @@ fn microwave(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
     face.half_right -= 0.035;
     face.center.x -= 0.035;
     b.face(door, face);
+    b.face(door, inner_face(&face, door_t, 1.0));
     b.joint(
         "door_hinge",
         JointKind::Revolute,
@@ -619,6 +634,7 @@ fn fridge(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
         pf.half_right -= 0.06;
         pf.center.x += if hinge_left { -0.06 } else { 0.06 };
         b.face(panel, pf);
+        b.face(panel, inner_face(&pf, pt, 1.0));
         b.joint(
             "door_in_door_hinge",
             JointKind::Revolute,
@@ -643,11 +659,13 @@ fn fridge(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
             )
             .front_face(1.0),
         );
+        b.face(door, inner_face(&door_box.front_face(1.0), door_t, 1.0));
     } else {
         let mut f = door_box.front_face(1.0);
         f.half_right -= 0.09;
         f.center.x -= inward * 0.09;
         b.face(door, f);
+        b.face(door, inner_face(&f, door_t, 1.0));
     }
 
     // Freezer drawer.
@@ -883,18 +901,15 @@ fn dishwasher(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
     );
     b.solid(door, door_box, &p.front);
     // The inner liner of the door, seen when it is open.
-    b.solid(
-        door,
-        Aabb::new(
-            -w / 2.0 + 0.03,
-            w / 2.0 - 0.03,
-            -d / 2.0,
-            -d / 2.0 + 0.01,
-            kick + 0.03,
-            h - 0.06,
-        ),
-        &p.interior,
+    let liner = Aabb::new(
+        -w / 2.0 + 0.03,
+        w / 2.0 - 0.03,
+        -d / 2.0,
+        -d / 2.0 + 0.01,
+        kick + 0.03,
+        h - 0.06,
     );
+    b.solid(door, liner, &p.interior);
     let handle = horizontal_handle(
         &mut b,
         door,
@@ -908,6 +923,8 @@ fn dishwasher(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
     f.half_up -= 0.06;
     f.center.z -= 0.06;
     b.face(door, f);
+    // Staff stick the door's inner markers on the liner, seen from above when the door is down.
+    b.face(door, inner_face(&liner.front_face(1.0), 0.01, 1.0));
     let door_joint = b.joint(
         "door_hinge",
         JointKind::Revolute,
@@ -1132,17 +1149,16 @@ fn washing_machine(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject 
     // Stickers on the ring, left and right of the porthole.
     let cap_r = r * 0.95;
     for s in [-1.0, 1.0] {
-        b.face(
-            door,
-            StickerFace {
-                center: Point3::new(s * (cap_r + r * 0.6) / 2.0, -d / 2.0 - door_t, zc),
-                right: Vector3::x(),
-                up: Vector3::z(),
-                half_right: (cap_r - r * 0.6) / 2.0 - 0.004,
-                half_up: r * 0.5,
-                weight: 1.0,
-            },
-        );
+        let face = StickerFace {
+            center: Point3::new(s * (cap_r + r * 0.6) / 2.0, -d / 2.0 - door_t, zc),
+            right: Vector3::x(),
+            up: Vector3::z(),
+            half_right: (cap_r - r * 0.6) / 2.0 - 0.004,
+            half_up: r * 0.5,
+            weight: 1.0,
+        };
+        b.face(door, face);
+        b.face(door, inner_face(&face, door_t, 1.0));
     }
     let handle = Point3::new(cap_r - 0.03, -d / 2.0 - door_t, zc);
     b.joint(
@@ -1489,6 +1505,7 @@ fn storage_furniture(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObjec
         f.half_right -= 0.05;
         f.center.x -= inward * 0.05;
         b.face(link, f);
+        b.face(link, inner_face(&f, front_t, 1.0));
         b.joint(
             &format!("{name}_hinge"),
             JointKind::Revolute,

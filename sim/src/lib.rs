@@ -45,7 +45,10 @@ mod truth;
 
 pub use board::{BoardMotion, BoardMotionConfig};
 pub use error::SimError;
-pub use markers::{MarkerConfig, marker_corners, place_markers, sticker_meshes};
+pub use markers::{
+    LinkCoverage, MAX_VIEW_ANGLE_DEG, MIN_SIDE_PX, MarkerConfig, PlacementCamera, link_coverage,
+    marker_corners, place_markers, placement_views, sticker_meshes,
+};
 pub use mesh::{INK_BLACK, Material, Mesh, PAPER_WHITE, Texture};
 pub use motion::{HandSegment, MotionConfig, MotionScript, Operation, Profile};
 pub use object::{

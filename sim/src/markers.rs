@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use pokenet_calibration::ArucoDictionary;
+use pokenet_geom::CameraIntrinsics;
 use rand::Rng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -38,8 +39,8 @@ impl Default for MarkerConfig {
             dictionary: "DICT_4X4_50".into(),
             side_m: 0.05,
             min_side_m: 0.025,
-            per_base: 3,
-            per_link: 2,
+            per_base: 4,
+            per_link: 3,
             max_tilt_deg: 8.0,
         }
     }
@@ -48,106 +49,137 @@ impl Default for MarkerConfig {
 /// Offset of a sticker from its surface (paper thickness), so it wins the depth test.
 const STICKER_LIFT_M: f64 = 0.0006;
 
+/// A camera staff check the markers with: where it is and its lens.
+#[derive(Debug, Clone)]
+pub struct PlacementCamera {
+    /// The camera in the world (`OpenCV` camera frame).
+    pub world_from_camera: Isometry3<f64>,
+    /// Its lens and image size.
+    pub intrinsics: CameraIntrinsics,
+}
+
+/// Where a marker is checked from: a camera with its image, or a bare eye point of the fan.
+enum View<'a> {
+    Camera(&'a PlacementCamera),
+    Eye(nalgebra::Point3<f64>),
+}
+
+impl View<'_> {
+    fn eye(&self) -> nalgebra::Point3<f64> {
+        match self {
+            View::Camera(c) => c.world_from_camera.translation.vector.into(),
+            View::Eye(p) => *p,
+        }
+    }
+
+    /// Whether a marker of `side_m` at `world_from_marker` lands whole in the image, at least
+    /// [`MIN_SIDE_PX`] across (always, for a bare eye point).
+    fn frames(&self, world_from_marker: &Isometry3<f64>, side_m: f64) -> bool {
+        let View::Camera(c) = self else { return true };
+        let camera_from_marker = c.world_from_camera.inverse() * world_from_marker;
+        let (w, h) = c.intrinsics.size();
+        let corners: Vec<_> = marker_corners(side_m)
+            .iter()
+            .map(|p| {
+                c.intrinsics
+                    .project(&(camera_from_marker * nalgebra::Point3::from(*p)))
+            })
+            .collect();
+        let inside = corners.iter().all(|p| {
+            p.is_some_and(|p| {
+                p.x > 4.0 && p.y > 4.0 && p.x < f64::from(w) - 4.0 && p.y < f64::from(h) - 4.0
+            })
+        });
+        if !inside {
+            return false;
+        }
+        let px: Vec<_> = corners.into_iter().flatten().collect();
+        let across = (px[0] - px[2]).norm().min((px[1] - px[3]).norm()) / std::f64::consts::SQRT_2;
+        across >= MIN_SIDE_PX
+    }
+}
+
+/// Smallest side, pixels, at which staff count a marker as well seen in a camera's image.
+pub const MIN_SIDE_PX: f64 = 18.0;
+
 /// Places markers on every link of `object` and assigns distinct ids.
+///
+/// Staff stick markers while they watch the cameras and move the parts: a link's markers go
+/// where the cameras see them over the link's whole motion, at least two of them in every state
+/// where the faces allow it, so that neighbouring markers are seen together and can be chained
+/// into one constellation. Here that is a greedy choice among random candidate spots on the
+/// link's sticker faces, each scored by the states of the object it is seen in by `cameras`
+/// (facing the camera within [`MAX_VIEW_ANGLE_DEG`], nothing of the object in between, whole in
+/// the image and at least [`MIN_SIDE_PX`] across); with no cameras, by a fan of
+/// [`placement_views`].
 pub fn place_markers(
     object: &mut ArticulatedObject,
     config: &MarkerConfig,
     dictionary: &ArucoDictionary,
+    cameras: &[PlacementCamera],
     rng: &mut ChaCha8Rng,
 ) -> Result<(), SimError> {
     let cells = f64::from(dictionary.cells());
     // The sticker is the marker plus one cell of white on every side.
     let sticker_scale = (cells + 2.0) / cells;
+    let views: Vec<View<'_>> = if cameras.is_empty() {
+        placement_views(object).into_iter().map(View::Eye).collect()
+    } else {
+        cameras.iter().map(View::Camera).collect()
+    };
+    // With real cameras one seeing a spot is all it takes; a fan view stands for a share.
+    let full_cover = if cameras.is_empty() {
+        VIEWS_FOR_FULL_COVER
+    } else {
+        1.0
+    };
     let mut placements: Vec<MarkerPlacement> = Vec::new();
-    for (link_index, link) in object.links.iter().enumerate() {
+    for link_index in 0..object.links.len() {
         let wanted = if link_index == 0 {
             config.per_base
         } else {
             config.per_link
         };
-        let faces = &link.sticker_faces;
-        if faces.is_empty() || wanted == 0 {
+        if object.links[link_index].sticker_faces.is_empty() || wanted == 0 {
             continue;
         }
-        // (centre, radius) of the stickers on this link, and how many each face has: staff
-        // spread a link's markers over its faces, so some are seen whatever its state.
-        let mut placed: Vec<(nalgebra::Point3<f64>, f64)> = Vec::new();
-        let mut per_face = vec![0usize; faces.len()];
-        let mut attempts = 0;
-        // Staff put a link's first marker where the cameras in front of the object see it: on a
-        // face looking forward (−y) when the link has one.
-        let front = |f: &StickerFace| f.normal().y < -0.7;
-        let has_front = faces.iter().any(front);
-        while placed.len() < wanted && attempts < 400 {
-            attempts += 1;
-            let front_only =
-                has_front && !faces.iter().zip(&per_face).any(|(f, n)| front(f) && *n > 0);
-            let weights: Vec<f64> = faces
-                .iter()
-                .zip(&per_face)
-                .map(|(f, n)| {
-                    if front_only && !front(f) {
-                        0.0
-                    } else {
-                        f.weight / (1.0 + 2.0 * *n as f64)
-                    }
-                })
-                .collect();
-            let mut pick = rng.random_range(0.0..weights.iter().sum::<f64>());
-            let face_index = weights
-                .iter()
-                .position(|w| {
-                    pick -= w;
-                    pick <= 0.0
-                })
-                .unwrap_or(faces.len() - 1);
-            let face = &faces[face_index];
-            let tilt = rng
-                .random_range(-config.max_tilt_deg..=config.max_tilt_deg)
-                .to_radians();
-            // A square rotated by `tilt` needs this much more room.
-            let grow = tilt.cos().abs() + tilt.sin().abs();
-            let fit = 2.0 * face.half_right.min(face.half_up) / (sticker_scale * grow);
-            let side = config.side_m.min(fit * 0.98);
-            if side < config.min_side_m {
-                continue;
-            }
-            let half = side * sticker_scale * grow / 2.0;
-            let slack_r = face.half_right - half;
-            let slack_u = face.half_up - half;
-            let du = if slack_r > 0.0 {
-                rng.random_range(-slack_r..=slack_r)
-            } else {
-                0.0
-            };
-            let dv = if slack_u > 0.0 {
-                rng.random_range(-slack_u..=slack_u)
-            } else {
-                0.0
-            };
-            let normal = face.normal();
-            let center = face.center + face.right * du + face.up * dv + normal * STICKER_LIFT_M;
-            let radius = side * sticker_scale * std::f64::consts::FRAC_1_SQRT_2;
-            if placed
-                .iter()
-                .any(|(c, r)| (c - center).norm() < r + radius + 0.005)
-            {
-                continue;
-            }
-            let (s, c) = tilt.sin_cos();
-            let x = face.right * c + face.up * s;
-            let y = -face.right * s + face.up * c;
-            let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, normal]));
-            placed.push((center, radius));
-            per_face[face_index] += 1;
+        let candidates = candidate_spots(
+            &object.links[link_index].sticker_faces,
+            config,
+            sticker_scale,
+            rng,
+        );
+        if candidates.is_empty() {
+            continue;
+        }
+        let states = placement_states(object, link_index);
+        let posed: Vec<PosedObject> = states.iter().map(|q| PosedObject::new(object, q)).collect();
+        // seen[c][k]: how many views see candidate c in state k.
+        let seen: Vec<Vec<usize>> = candidates
+            .iter()
+            .map(|c| {
+                posed
+                    .iter()
+                    .map(|p| {
+                        let world_from_marker = p.world_from_link[link_index] * c.link_from_marker;
+                        views
+                            .iter()
+                            .filter(|v| {
+                                p.sees(&world_from_marker, &v.eye())
+                                    && v.frames(&world_from_marker, c.side_m)
+                            })
+                            .count()
+                    })
+                    .collect()
+            })
+            .collect();
+        for c in choose_spots(&candidates, &seen, wanted, full_cover) {
+            let spot = &candidates[c];
             placements.push(MarkerPlacement {
                 id: 0,
                 link: link_index,
-                side_m: side,
-                link_from_marker: Isometry3::from_parts(
-                    Translation3::from(center.coords),
-                    UnitQuaternion::from_rotation_matrix(&rotation),
-                ),
+                side_m: spot.side_m,
+                link_from_marker: spot.link_from_marker,
             });
         }
     }
@@ -168,6 +200,386 @@ pub fn place_markers(
     }
     object.markers = placements;
     Ok(())
+}
+
+/// Largest angle between a marker's normal and the line to a camera at which staff count the
+/// marker as seen, degrees (`ArUco` detection degrades fast beyond it).
+pub const MAX_VIEW_ANGLE_DEG: f64 = 65.0;
+
+/// Candidate spots drawn per link.
+const CANDIDATES_PER_LINK: usize = 48;
+
+/// Joint states sampled over a movable link's range when scoring spots.
+const STATES_PER_JOINT: usize = 13;
+
+/// Fan views that must see a spot in a state for it to count as fully covered there.
+const VIEWS_FOR_FULL_COVER: f64 = 4.0;
+
+/// Markers per state the choice aims for (a pair seen together chains the constellation).
+const COVER_TARGET: f64 = 2.0;
+
+/// One place a marker could go on a link.
+#[derive(Debug, Clone)]
+struct Spot {
+    link_from_marker: Isometry3<f64>,
+    side_m: f64,
+    /// Centre of the sticker, link frame.
+    center: nalgebra::Point3<f64>,
+    /// Radius of the sticker's circumcircle, metres.
+    radius_m: f64,
+}
+
+/// Eye points of the cameras staff check the markers with: a fan in front of the object
+/// (azimuth −70° … 70° from the object's front, −y), 1.5 m away, at eye heights 0.9 m and
+/// 1.6 m, the span [`crate::RigConfig`]'s defaults place the two cameras in.
+#[must_use]
+pub fn placement_views(object: &ArticulatedObject) -> Vec<nalgebra::Point3<f64>> {
+    let center = object.world_from_base * nalgebra::Point3::new(0.0, 0.0, object.size_m[2] / 2.0);
+    let mut views = Vec::new();
+    for az_deg in [-70.0f64, -50.0, -30.0, -10.0, 10.0, 30.0, 50.0, 70.0] {
+        let dir = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), az_deg.to_radians())
+            * -Vector3::y();
+        for height_m in [0.9, 1.6] {
+            views.push(nalgebra::Point3::new(
+                center.x + 1.5 * dir.x,
+                center.y + 1.5 * dir.y,
+                height_m,
+            ));
+        }
+    }
+    views
+}
+
+/// The object states a link's spots are scored in: for a movable link, its joint swept over its
+/// range with the joints above it open (a rack on a door moves with the door open) and the
+/// others closed; for the base, all closed and each joint open alone (an open door hides what
+/// is behind it).
+fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<Vec<f64>> {
+    let closed = vec![0.0; object.joints.len()];
+    if link == 0 {
+        let mut states = vec![closed.clone()];
+        for (j, joint) in object.joints.iter().enumerate() {
+            let mut q = closed.clone();
+            q[j] = joint.upper;
+            states.push(q);
+        }
+        return states;
+    }
+    let Some(own) = object.joints.iter().position(|j| j.child == link) else {
+        return vec![closed];
+    };
+    let mut base = closed;
+    let mut parent = object.joints[own].parent;
+    while parent != 0 {
+        let Some(j) = object.joints.iter().position(|j| j.child == parent) else {
+            break;
+        };
+        base[j] = object.joints[j].upper;
+        parent = object.joints[j].parent;
+    }
+    let joint = &object.joints[own];
+    (0..STATES_PER_JOINT)
+        .map(|k| {
+            let mut q = base.clone();
+            q[own] = joint.lower
+                + (joint.upper - joint.lower) * k as f64 / (STATES_PER_JOINT - 1) as f64;
+            q
+        })
+        .collect()
+}
+
+/// Random spots on a link's sticker faces, spread over the faces by their weights.
+fn candidate_spots(
+    faces: &[StickerFace],
+    config: &MarkerConfig,
+    sticker_scale: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Spot> {
+    let mut spots = Vec::new();
+    let mut per_face = vec![0usize; faces.len()];
+    let mut attempts = 0;
+    while spots.len() < CANDIDATES_PER_LINK && attempts < 8 * CANDIDATES_PER_LINK {
+        attempts += 1;
+        let weights: Vec<f64> = faces
+            .iter()
+            .zip(&per_face)
+            .map(|(f, n)| f.weight / (1.0 + *n as f64))
+            .collect();
+        let mut pick = rng.random_range(0.0..weights.iter().sum::<f64>());
+        let face_index = weights
+            .iter()
+            .position(|w| {
+                pick -= w;
+                pick <= 0.0
+            })
+            .unwrap_or(faces.len() - 1);
+        let face = &faces[face_index];
+        let tilt = rng
+            .random_range(-config.max_tilt_deg..=config.max_tilt_deg)
+            .to_radians();
+        // A square rotated by `tilt` needs this much more room.
+        let grow = tilt.cos().abs() + tilt.sin().abs();
+        let fit = 2.0 * face.half_right.min(face.half_up) / (sticker_scale * grow);
+        let side = config.side_m.min(fit * 0.98);
+        if side < config.min_side_m {
+            continue;
+        }
+        let half = side * sticker_scale * grow / 2.0;
+        let slack_r = face.half_right - half;
+        let slack_u = face.half_up - half;
+        let du = if slack_r > 0.0 {
+            rng.random_range(-slack_r..=slack_r)
+        } else {
+            0.0
+        };
+        let dv = if slack_u > 0.0 {
+            rng.random_range(-slack_u..=slack_u)
+        } else {
+            0.0
+        };
+        let normal = face.normal();
+        let center = face.center + face.right * du + face.up * dv + normal * STICKER_LIFT_M;
+        let (s, c) = tilt.sin_cos();
+        let x = face.right * c + face.up * s;
+        let y = -face.right * s + face.up * c;
+        let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, normal]));
+        per_face[face_index] += 1;
+        spots.push(Spot {
+            link_from_marker: Isometry3::from_parts(
+                Translation3::from(center.coords),
+                UnitQuaternion::from_rotation_matrix(&rotation),
+            ),
+            side_m: side,
+            center,
+            radius_m: side * sticker_scale * std::f64::consts::FRAC_1_SQRT_2,
+        });
+    }
+    spots
+}
+
+/// Greedy choice of up to `wanted` non-overlapping spots: each pick adds the most cover, where
+/// a state's cover is the sum over the chosen spots of the views seeing them (capped at
+/// `full_cover` views each), counted up to [`COVER_TARGET`] markers. Staff stick all the
+/// markers a link gets even where the cameras see no better spot (the annotator then reports
+/// the ones never seen).
+fn choose_spots(spots: &[Spot], seen: &[Vec<usize>], wanted: usize, full_cover: f64) -> Vec<usize> {
+    let states = seen.first().map_or(0, Vec::len);
+    let weight = |c: usize, k: usize| (seen[c][k] as f64 / full_cover).min(1.0);
+    let mut cover = vec![0.0f64; states];
+    let mut chain = vec![0.0f64; states];
+    let mut chosen: Vec<usize> = Vec::new();
+    while chosen.len() < wanted {
+        let mut best: Option<(f64, usize)> = None;
+        for c in 0..spots.len() {
+            if chosen.iter().any(|&o| {
+                (spots[o].center - spots[c].center).norm()
+                    < spots[o].radius_m + spots[c].radius_m + 0.005
+            }) {
+                continue;
+            }
+            // Cover gained up to the target, then (a little) beyond it, then views in all; and
+            // the chain: a marker seen in two neighbouring states ties the markers seen in
+            // either together.
+            let gain: f64 = (0..states)
+                .map(|k| {
+                    let w = weight(c, k);
+                    let to_target = (cover[k] + w).min(COVER_TARGET) - cover[k].min(COVER_TARGET);
+                    to_target + 0.05 * w + 0.001 * seen[c][k] as f64
+                })
+                .sum::<f64>()
+                + (1..states)
+                    .map(|k| {
+                        let w = weight(c, k - 1).min(weight(c, k));
+                        (chain[k] + w).min(1.0) - chain[k].min(1.0)
+                    })
+                    .sum::<f64>();
+            if best.is_none_or(|(g, _)| gain > g) {
+                best = Some((gain, c));
+            }
+        }
+        let Some((_, c)) = best else { break };
+        for (k, cover_k) in cover.iter_mut().enumerate() {
+            *cover_k += weight(c, k);
+        }
+        for (k, chain_k) in chain.iter_mut().enumerate().skip(1) {
+            *chain_k += weight(c, k - 1).min(weight(c, k));
+        }
+        chosen.push(c);
+    }
+    chosen
+}
+
+/// A box as its (min, max) corners, world frame.
+type Bounds = [Vector3<f64>; 2];
+
+/// A triangle's corners, world frame.
+type Triangle = [Vector3<f64>; 3];
+
+/// The object's triangles in the world at one state, for line-of-sight tests.
+struct PosedObject {
+    world_from_link: Vec<Isometry3<f64>>,
+    /// Per mesh: its world bounds and triangles.
+    meshes: Vec<(Bounds, Vec<Triangle>)>,
+}
+
+impl PosedObject {
+    fn new(object: &ArticulatedObject, q: &[f64]) -> Self {
+        let world_from_link = object.link_poses(q);
+        let mut meshes = Vec::new();
+        for (link, pose) in object.links.iter().zip(&world_from_link) {
+            for mesh in &link.meshes {
+                let points: Vec<Vector3<f64>> = mesh
+                    .positions
+                    .iter()
+                    .map(|p| (pose * p.cast::<f64>()).coords)
+                    .collect();
+                let Some(first) = points.first() else {
+                    continue;
+                };
+                let (lo, hi) = points
+                    .iter()
+                    .fold((*first, *first), |(lo, hi), p| (lo.inf(p), hi.sup(p)));
+                let triangles = mesh
+                    .triangles
+                    .iter()
+                    .map(|t| t.map(|i| points[i as usize]))
+                    .collect();
+                meshes.push(([lo, hi], triangles));
+            }
+        }
+        Self {
+            world_from_link,
+            meshes,
+        }
+    }
+
+    /// Whether a marker at `world_from_marker` faces `eye` within [`MAX_VIEW_ANGLE_DEG`] with
+    /// nothing of the object on the line between them.
+    fn sees(&self, world_from_marker: &Isometry3<f64>, eye: &nalgebra::Point3<f64>) -> bool {
+        let normal = world_from_marker.rotation * Vector3::z();
+        let from = world_from_marker.translation.vector + normal * 0.002;
+        let to_eye = eye.coords - from;
+        let distance = to_eye.norm();
+        if normal.dot(&to_eye) < distance * MAX_VIEW_ANGLE_DEG.to_radians().cos() {
+            return false;
+        }
+        !self.meshes.iter().any(|(bounds, triangles)| {
+            segment_meets_box(&from, &to_eye, bounds)
+                && triangles
+                    .iter()
+                    .any(|t| segment_meets_triangle(&from, &to_eye, t))
+        })
+    }
+}
+
+/// Whether the segment `from + s·dir`, s in [0, 1], meets the box `[lo, hi]` (slab test).
+fn segment_meets_box(
+    from: &Vector3<f64>,
+    dir: &Vector3<f64>,
+    [lo, hi]: &[Vector3<f64>; 2],
+) -> bool {
+    let (mut s0, mut s1) = (0.0f64, 1.0f64);
+    for k in 0..3 {
+        if dir[k].abs() < 1e-12 {
+            if from[k] < lo[k] || from[k] > hi[k] {
+                return false;
+            }
+            continue;
+        }
+        let a = (lo[k] - from[k]) / dir[k];
+        let b = (hi[k] - from[k]) / dir[k];
+        s0 = s0.max(a.min(b));
+        s1 = s1.min(a.max(b));
+        if s0 > s1 {
+            return false;
+        }
+    }
+    true
+}
+
+/// Whether the segment `from + s·dir`, s in (0, 1), crosses the triangle (Möller–Trumbore).
+fn segment_meets_triangle(from: &Vector3<f64>, dir: &Vector3<f64>, t: &[Vector3<f64>; 3]) -> bool {
+    let e1 = t[1] - t[0];
+    let e2 = t[2] - t[0];
+    let p = dir.cross(&e2);
+    let det = e1.dot(&p);
+    if det.abs() < 1e-14 {
+        return false;
+    }
+    let inv = 1.0 / det;
+    let r = from - t[0];
+    let u = r.dot(&p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return false;
+    }
+    let qv = r.cross(&e1);
+    let v = dir.dot(&qv) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return false;
+    }
+    let s = e2.dot(&qv) * inv;
+    s > 1e-9 && s < 1.0
+}
+
+/// How well one link's markers are seen over its sampled placement states.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinkCoverage {
+    /// The link's name.
+    pub name: String,
+    /// Share of the states with at least one of its markers in view.
+    pub seen_one: f64,
+    /// Share of the states with at least two of its markers in view.
+    pub seen_two: f64,
+    /// Share of neighbouring state pairs with one marker in view in both (what chains the
+    /// link's markers into one constellation).
+    pub chained: f64,
+}
+
+/// For each link (in link order, base first), how well `cameras` see its markers over its
+/// sampled placement states (the fan of [`placement_views`] when there are no cameras).
+#[must_use]
+pub fn link_coverage(object: &ArticulatedObject, cameras: &[PlacementCamera]) -> Vec<LinkCoverage> {
+    let views: Vec<View<'_>> = if cameras.is_empty() {
+        placement_views(object).into_iter().map(View::Eye).collect()
+    } else {
+        cameras.iter().map(View::Camera).collect()
+    };
+    (0..object.links.len())
+        .map(|link| {
+            let states = placement_states(object, link);
+            // in_view[k]: the ids of the link's markers seen in state k.
+            let in_view: Vec<Vec<u32>> = states
+                .iter()
+                .map(|q| {
+                    let posed = PosedObject::new(object, q);
+                    object
+                        .markers
+                        .iter()
+                        .filter(|m| m.link == link)
+                        .filter(|m| {
+                            let pose = posed.world_from_link[link] * m.link_from_marker;
+                            views
+                                .iter()
+                                .any(|v| posed.sees(&pose, &v.eye()) && v.frames(&pose, m.side_m))
+                        })
+                        .map(|m| m.id)
+                        .collect()
+                })
+                .collect();
+            let n = in_view.len().max(1) as f64;
+            let pairs = in_view.len().saturating_sub(1).max(1) as f64;
+            LinkCoverage {
+                name: object.links[link].name.clone(),
+                seen_one: in_view.iter().filter(|v| !v.is_empty()).count() as f64 / n,
+                seen_two: in_view.iter().filter(|v| v.len() >= 2).count() as f64 / n,
+                chained: in_view
+                    .windows(2)
+                    .filter(|w| w[0].iter().any(|id| w[1].contains(id)))
+                    .count() as f64
+                    / pairs,
+            }
+        })
+        .collect()
 }
 
 /// The sticker meshes of every marker (marker frame), keyed by marker id.
@@ -210,4 +622,37 @@ pub fn marker_corners(side_m: f64) -> [Vector3<f64>; 4] {
         Vector3::new(h, -h, 0.0),
         Vector3::new(-h, -h, 0.0),
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::object::Category;
+
+    /// Doors on vertical hinges and drawers are seen in every sampled state; lids, flaps and a
+    /// rack hidden inside until it slides out are seen in most (their faces turn edge-on or
+    /// away in between, and nothing in the virtual lab sticks out from them to carry a marker).
+    #[test]
+    fn every_movable_links_markers_stay_in_view_over_its_motion() {
+        let mut short = Vec::new();
+        for category in Category::ALL {
+            for seed in 0..4 {
+                let object =
+                    crate::take::build_object(category, seed, &MarkerConfig::default()).unwrap();
+                for (link, c) in link_coverage(&object, &[]).into_iter().enumerate().skip(1) {
+                    let (name, one, two) = (c.name, c.seen_one, c.seen_two);
+                    let joint = object.joints.iter().find(|j| j.child == link).unwrap();
+                    let always = match joint.kind {
+                        crate::object::JointKind::Prismatic => joint.requires.is_none(),
+                        crate::object::JointKind::Revolute => joint.axis.z.abs() > 0.9,
+                    };
+                    let need = if always { 1.0 } else { 7.0 / 13.0 - 1e-9 };
+                    if one < need {
+                        short.push(format!("{category}-{seed} {name}: {one:.2} (≥2: {two:.2})"));
+                    }
+                }
+            }
+        }
+        assert!(short.is_empty(), "links out of view too often: {short:?}");
+    }
 }

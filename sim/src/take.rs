@@ -19,11 +19,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::board::{BoardMotion, BoardMotionConfig};
 use crate::categories;
-use crate::markers::{MarkerConfig, place_markers, sticker_meshes};
+use crate::markers::{MarkerConfig, PlacementCamera, place_markers, sticker_meshes};
 use crate::motion::{MotionConfig, MotionScript};
 use crate::object::{ArticulatedObject, Category, Support};
 use crate::render::{CameraRenderer, Lighting, RenderOptions, RenderedView, SceneItem};
-use crate::rig::RigConfig;
+use crate::rig::{RigConfig, SimRig};
 
 /// Bounding radius a shared rig is sized for (`SimConfig::rig_seed`), metres.
 const SHARED_RIG_RADIUS_M: f64 = 0.6;
@@ -128,12 +128,13 @@ pub struct SimConfig {
     pub operator: String,
     /// What is filmed.
     pub subject: Subject,
-    /// Seed of the rig placement and lens; defaults to the take seed. Given explicitly, the rig
-    /// is a *shared* rig, as in a lab where one rig films a board and then many objects: its
-    /// geometry (the cameras relative to each other, the lenses) depends on this seed alone,
-    /// sized for objects of up to 0.6 m bounding radius (larger ones are seen in part), and the whole rig is moved across the
-    /// floor to face whatever is filmed. So a board take and object takes with the same `rig_seed` share one
-    /// calibration.
+    /// Seed of the rig placement and lens; defaults to the object's seed (the takes of one
+    /// object share its rig, and its markers are placed where that rig sees them). Given
+    /// explicitly, the rig is a *shared* rig, as in a lab where one rig films a board and then
+    /// many objects: its geometry (the cameras relative to each other, the lenses) depends on
+    /// this seed alone, sized for objects of up to 0.6 m bounding radius (larger ones are seen
+    /// in part), and the whole rig is moved across the floor to face whatever is filmed. So a
+    /// board take and object takes with the same `rig_seed` share one calibration.
     #[serde(default)]
     pub rig_seed: Option<u64>,
     /// Capture timing and files.
@@ -287,6 +288,12 @@ impl SimConfig {
         Ok(())
     }
 
+    /// The seed of the rig: `rig_seed`, else the object's seed.
+    #[must_use]
+    pub fn rig_seed_or_default(&self) -> u64 {
+        self.rig_seed.unwrap_or_else(|| self.object_seed())
+    }
+
     /// The seed of the object instance.
     #[must_use]
     pub fn object_seed(&self) -> u64 {
@@ -347,11 +354,22 @@ pub struct Progress {
 }
 
 /// The object of an object take, built deterministically from its seed.
+///
+/// Its markers are placed for a fan of views in front of it ([`crate::placement_views`]); a take
+/// places them for its own rig's cameras instead.
 pub fn build_object(
     category: Category,
     object_seed: u64,
     markers: &MarkerConfig,
 ) -> Result<ArticulatedObject, SimError> {
+    let (mut object, mut rng) = object_geometry(category, object_seed);
+    stick_markers(&mut object, markers, &[], &mut rng)?;
+    Ok(object)
+}
+
+/// The object's links and joints, placed on its support, and the random stream that goes on
+/// to place its markers.
+fn object_geometry(category: Category, object_seed: u64) -> (ArticulatedObject, ChaCha8Rng) {
     let mut rng = ChaCha8Rng::seed_from_u64(object_seed ^ 0x6f62_6a65_6374);
     let instance = format!("{object_seed:04}");
     let mut object = categories::build(category, &mut rng, instance);
@@ -359,12 +377,22 @@ pub fn build_object(
         Support::Table { height_m } => nalgebra::Isometry3::translation(0.0, 0.0, height_m),
         Support::Floor | Support::Wall => nalgebra::Isometry3::identity(),
     };
+    (object, rng)
+}
+
+/// Sticks the markers (for `cameras`, or the fan of views when there are none) and checks the
+/// object.
+fn stick_markers(
+    object: &mut ArticulatedObject,
+    markers: &MarkerConfig,
+    cameras: &[PlacementCamera],
+    rng: &mut ChaCha8Rng,
+) -> Result<(), SimError> {
     let dictionary = ArucoDictionary::from_name(&markers.dictionary)?;
-    place_markers(&mut object, markers, &dictionary, &mut rng)?;
+    place_markers(object, markers, &dictionary, cameras, rng)?;
     object
         .validate()
-        .map_err(|e| SimError::InvalidConfig(format!("{category}: {e}")))?;
-    Ok(object)
+        .map_err(|e| SimError::InvalidConfig(format!("{}: {e}", object.category)))
 }
 
 /// The marker layout staff would write for this object.
@@ -521,14 +549,117 @@ pub enum FrameSink {
     Discard,
 }
 
+/// Camera placements an object's own rig is chosen from (see [`scene_of`]).
+const RIG_TRIES: usize = 4;
+
+/// The colour cameras of a rig, where staff check the markers with.
+fn placement_cameras(sim_rig: &SimRig) -> Vec<PlacementCamera> {
+    sim_rig
+        .rig
+        .cameras
+        .iter()
+        .filter(|c| c.kind == StreamKind::Color)
+        .map(|c| PlacementCamera {
+            world_from_camera: *(sim_rig.world_from_rig * c.camera_from_rig.inverse()).isometry(),
+            intrinsics: c.intrinsics,
+        })
+        .collect()
+}
+
+/// The rig of a take: the shared rig moved to face the subject, or one placed around it,
+/// drawn from `rig_rng` (seeded by `rig_seed`, else the object's seed, so that it can be made
+/// again for [`object_scene`] and before the markers are stuck: staff place them where the
+/// rig's cameras see them).
+fn rig_for(
+    config: &SimConfig,
+    object: Option<&ArticulatedObject>,
+    rig_rng: &mut ChaCha8Rng,
+) -> Result<SimRig, SimError> {
+    let (center, radius, front) = match object {
+        Some(object) => {
+            let [w, d, h] = object.size_m;
+            let c = object.world_from_base * Point3::new(0.0, 0.0, h / 2.0);
+            let c = if object.support == Support::Wall {
+                object.world_from_base * Point3::new(0.0, 0.0, (h + sill_of(object)) / 2.0)
+            } else {
+                c
+            };
+            let r = if object.support == Support::Wall {
+                0.5 * (w * w + (h - sill_of(object)).powi(2)).sqrt()
+            } else {
+                0.5 * (w * w + d * d + h * h).sqrt()
+            };
+            (c, r, -Vector3::y())
+        }
+        None => (Point3::new(0.0, 0.0, 1.1), 0.6, -Vector3::y()),
+    };
+    Ok(if config.rig_seed.is_some() {
+        // A shared rig: generated around a canonical workspace (aimed at 0.8 m, a typical
+        // object's middle), then moved across the floor to the subject; a translation keeps
+        // every camera's pose relative to the others, and the cameras keep their height.
+        let canonical = Point3::new(0.0, 0.0, 0.8);
+        let mut shared = rig::generate(
+            &config.rig,
+            &canonical,
+            SHARED_RIG_RADIUS_M,
+            &front,
+            rig_rng,
+        )?;
+        let shift: Transform<pokenet_geom::frame::World, pokenet_geom::frame::World> =
+            Transform::from_parts(
+                Vector3::new(center.x - canonical.x, center.y - canonical.y, 0.0),
+                UnitQuaternion::identity(),
+            );
+        shared.world_from_rig = shift * shared.world_from_rig;
+        shared
+    } else {
+        rig::generate(&config.rig, &center, radius, &front, rig_rng)?
+    })
+}
+
 /// The object, room, hand and demonstration of an object take, drawn from the take's random
 /// stream in the order [`simulate`] draws them.
 fn scene_of(
     config: &SimConfig,
     category: Category,
     rng: &mut ChaCha8Rng,
-) -> Result<(SceneModel, MotionScript), SimError> {
-    let object = build_object(category, config.object_seed(), &config.markers)?;
+) -> Result<(SceneModel, MotionScript, SimRig), SimError> {
+    let (bare, object_rng) = object_geometry(category, config.object_seed());
+    let mut rig_rng = ChaCha8Rng::seed_from_u64(config.rig_seed_or_default() ^ 0x0072_6967);
+    // A shared rig stays where it was calibrated; a rig of the object's own is set up the way
+    // staff do it: they try a few camera placements, stick the markers for each and keep the
+    // one that sees the parts best over their motion.
+    let tries = if config.rig_seed.is_some() {
+        1
+    } else {
+        RIG_TRIES
+    };
+    let mut best: Option<(f64, ArticulatedObject, SimRig)> = None;
+    for _ in 0..tries {
+        let sim_rig = rig_for(config, Some(&bare), &mut rig_rng)?;
+        let cameras = placement_cameras(&sim_rig);
+        let mut object = bare.clone();
+        stick_markers(
+            &mut object,
+            &config.markers,
+            &cameras,
+            &mut object_rng.clone(),
+        )?;
+        let score = if tries > 1 {
+            crate::markers::link_coverage(&object, &cameras)
+                .iter()
+                .map(|c| c.seen_one + 0.5 * c.seen_two + c.chained)
+                .sum()
+        } else {
+            0.0
+        };
+        if best.as_ref().is_none_or(|(b, _, _)| score > *b) {
+            best = Some((score, object, sim_rig));
+        }
+    }
+    let Some((_, object, sim_rig)) = best else {
+        return Err(SimError::InvalidConfig("no rig was placed".into()));
+    };
     let dictionary = ArucoDictionary::from_name(&config.markers.dictionary)?;
     let stickers = sticker_meshes(&object, &dictionary)?;
     let environment = Environment::around(&object, rng);
@@ -542,6 +673,7 @@ fn scene_of(
             stickers,
         },
         script,
+        sim_rig,
     ))
 }
 
@@ -554,7 +686,7 @@ pub fn object_scene(config: &SimConfig) -> Result<(SceneModel, MotionScript), Si
         return Err(SimError::InvalidConfig("not an object take".into()));
     };
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    scene_of(config, *category, &mut rng)
+    scene_of(config, *category, &mut rng).map(|(scene, script, _)| (scene, script))
 }
 
 /// Simulates one take and writes `recording`, `recording.truth.json` and the description file.
@@ -577,8 +709,6 @@ pub fn simulate_into(
     config.validate()?;
     let wall = Instant::now();
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    let mut rig_rng =
-        ChaCha8Rng::seed_from_u64(config.rig_seed.unwrap_or(config.seed) ^ 0x0072_6967);
     let dir = recording
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -594,45 +724,60 @@ pub fn simulate_into(
         .unwrap_or_default();
 
     // The subject and its motion.
-    let (scene_model, script, board_motion, description_path, session) = match &config.subject {
-        Subject::Object { category, .. } => {
-            let (model, script) = scene_of(config, *category, &mut rng)?;
-            let object = &model.object;
-            let id = object.object_id();
-            let description = object_description(object, &config.markers.dictionary);
-            let description_path = dir.join(format!("{id}.object.yaml"));
-            description.save(&description_path)?;
-            let mut session = SessionMetadata::new(
-                id,
-                category.name(),
-                object.instance.clone(),
-                config.take,
-                config.rig.rig_id.clone(),
-            );
-            session.marker_layout = format!("{}.object.yaml", description.object_id);
-            (Some(model), Some(script), None, description_path, session)
-        }
-        Subject::Board { board } => {
-            let stem = recording
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            let description_path = dir.join(format!("{stem}.board.yaml"));
-            board.save(&description_path)?;
-            let kind = match board.kind {
-                BoardKind::Charuco => "charuco",
-                BoardKind::Chessboard => "chessboard",
-            };
-            let session = SessionMetadata::new(
-                format!("board-{kind}-{}x{}", board.squares_x, board.squares_y),
-                "calibration_board",
-                kind,
-                config.take,
-                config.rig.rig_id.clone(),
-            );
-            (None, None, Some(board.clone()), description_path, session)
-        }
-    };
+    let (scene_model, script, board_motion, description_path, session, object_rig) =
+        match &config.subject {
+            Subject::Object { category, .. } => {
+                let (model, script, object_rig) = scene_of(config, *category, &mut rng)?;
+                let object = &model.object;
+                let id = object.object_id();
+                let description = object_description(object, &config.markers.dictionary);
+                let description_path = dir.join(format!("{id}.object.yaml"));
+                description.save(&description_path)?;
+                let mut session = SessionMetadata::new(
+                    id,
+                    category.name(),
+                    object.instance.clone(),
+                    config.take,
+                    config.rig.rig_id.clone(),
+                );
+                session.marker_layout = format!("{}.object.yaml", description.object_id);
+                (
+                    Some(model),
+                    Some(script),
+                    None,
+                    description_path,
+                    session,
+                    Some(object_rig),
+                )
+            }
+            Subject::Board { board } => {
+                let stem = recording
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                let description_path = dir.join(format!("{stem}.board.yaml"));
+                board.save(&description_path)?;
+                let kind = match board.kind {
+                    BoardKind::Charuco => "charuco",
+                    BoardKind::Chessboard => "chessboard",
+                };
+                let session = SessionMetadata::new(
+                    format!("board-{kind}-{}x{}", board.squares_x, board.squares_y),
+                    "calibration_board",
+                    kind,
+                    config.take,
+                    config.rig.rig_id.clone(),
+                );
+                (
+                    None,
+                    None,
+                    Some(board.clone()),
+                    description_path,
+                    session,
+                    None,
+                )
+            }
+        };
     let mut session = session;
     session.operator.clone_from(&config.operator);
     session
@@ -646,45 +791,13 @@ pub fn simulate_into(
     );
 
     // The rig around the subject.
-    let (center, radius, front) = match &scene_model {
-        Some(m) => {
-            let [w, d, h] = m.object.size_m;
-            let c = m.object.world_from_base * Point3::new(0.0, 0.0, h / 2.0);
-            let c = if m.object.support == Support::Wall {
-                m.object.world_from_base * Point3::new(0.0, 0.0, (h + sill_of(&m.object)) / 2.0)
-            } else {
-                c
-            };
-            let r = if m.object.support == Support::Wall {
-                0.5 * (w * w + (h - sill_of(&m.object)).powi(2)).sqrt()
-            } else {
-                0.5 * (w * w + d * d + h * h).sqrt()
-            };
-            (c, r, -Vector3::y())
-        }
-        None => (Point3::new(0.0, 0.0, 1.1), 0.6, -Vector3::y()),
-    };
-    let sim_rig = if config.rig_seed.is_some() {
-        // A shared rig: generated around a canonical workspace (aimed at 0.8 m, a typical
-        // object's middle), then moved across the floor to the subject; a translation keeps
-        // every camera's pose relative to the others, and the cameras keep their height.
-        let canonical = Point3::new(0.0, 0.0, 0.8);
-        let mut shared = rig::generate(
-            &config.rig,
-            &canonical,
-            SHARED_RIG_RADIUS_M,
-            &front,
-            &mut rig_rng,
-        )?;
-        let shift: Transform<pokenet_geom::frame::World, pokenet_geom::frame::World> =
-            Transform::from_parts(
-                Vector3::new(center.x - canonical.x, center.y - canonical.y, 0.0),
-                UnitQuaternion::identity(),
-            );
-        shared.world_from_rig = shift * shared.world_from_rig;
-        shared
-    } else {
-        rig::generate(&config.rig, &center, radius, &front, &mut rig_rng)?
+    let sim_rig = match object_rig {
+        Some(r) => r,
+        None => rig_for(
+            config,
+            None,
+            &mut ChaCha8Rng::seed_from_u64(config.rig_seed_or_default() ^ 0x0072_6967),
+        )?,
     };
 
     // The board's path needs the rig; boards are filmed in an empty room.
@@ -1091,4 +1204,56 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.random_range(f64::EPSILON..1.0);
     let u2: f64 = rng.random();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// With the markers placed for the take's own cameras, the movable parts keep a marker in
+    /// a camera's view over most of their range (at least 80 % of the sampled states over
+    /// all parts), and no part drops out of view for most of its range (lids, flaps and a rack
+    /// inside the machine turn or hide their faces part of the way; a drawer pulled all the way
+    /// out may leave the image).
+    #[test]
+    fn markers_are_placed_where_the_takes_cameras_see_them() {
+        let mut short = Vec::new();
+        let mut rows = Vec::new();
+        let mut shares = Vec::new();
+        for category in Category::ALL {
+            for seed in 0..2 {
+                let config = SimConfig::object(category, 100 + seed);
+                let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+                let (scene, _, sim_rig) = scene_of(&config, category, &mut rng).unwrap();
+                let cameras = placement_cameras(&sim_rig);
+                let object = &scene.object;
+                for (link, c) in crate::markers::link_coverage(object, &cameras)
+                    .into_iter()
+                    .enumerate()
+                    .skip(1)
+                {
+                    let (name, one, two) = (c.name, c.seen_one, c.seen_two);
+                    let joint = object.joints.iter().find(|j| j.child == link).unwrap();
+                    let always = match joint.kind {
+                        crate::JointKind::Prismatic => joint.requires.is_none(),
+                        crate::JointKind::Revolute => joint.axis.z.abs() > 0.9,
+                    };
+                    rows.push(format!("{category}-{seed} {name}: {one:.2} / {two:.2}"));
+                    shares.push(one);
+                    let need = if always { 7.0 / 13.0 } else { 5.0 / 13.0 } - 1e-9;
+                    if one < need {
+                        short.push(format!("{category}-{seed} {name}: {one:.2} (≥2: {two:.2})"));
+                    }
+                }
+            }
+        }
+        eprintln!("{}", rows.join("\n"));
+        let mean = shares.iter().sum::<f64>() / shares.len() as f64;
+        eprintln!("mean share of states with a marker in view: {mean:.3}");
+        assert!(mean >= 0.8, "parts in view in {mean:.3} of their states");
+        assert!(
+            short.is_empty(),
+            "links out of the cameras' view too often: {short:?}"
+        );
+    }
 }

@@ -1,6 +1,8 @@
 //! OpenCV's own ArUco detector must find the rendered markers with the right ids, and on a
 //! noise-free render their corners must lie within 0.5 px of the truth projected through the
-//! true camera model (lens distortion included).
+//! true camera model (lens distortion included), for markers of 20 px or more seen within 50° of
+//! face-on. (Markers are placed for the take's cameras up to 65° from face-on; OpenCV's
+//! corners of such oblique ones are off by up to ~0.8 px, which the tally prints.)
 //!
 //! "Noise-free" is [`ColorSensorConfig::ideal`]: no noise or blur and a *linear* response, so a
 //! pixel is its mean radiance. (sRGB encoding brightens anti-aliased edge pixels and makes every
@@ -115,7 +117,11 @@ fn check_take(category: Category, seed: u64, tally: &mut Tally) {
                 .fold(0.0, f64::max);
             tally.detections += 1;
             tally.worst_all_px = tally.worst_all_px.max(worst);
-            if shortest_side >= 20.0 {
+            let camera_from_marker = camera_from_world * world_from_marker;
+            let to_marker = camera_from_marker.translation_m();
+            let normal = camera_from_marker.rotation() * nalgebra::Vector3::z();
+            let face_on = -normal.dot(&to_marker) / to_marker.norm() >= 50f64.to_radians().cos();
+            if shortest_side >= 20.0 && face_on {
                 tally.checked += 1;
                 tally.sum_checked_px += worst;
                 tally.worst_checked_px = tally.worst_checked_px.max(worst);

@@ -86,7 +86,8 @@ pub struct Args {
     /// Seed of the object instance (default: the take seed).
     #[arg(long)]
     pub object_seed: Option<u64>,
-    /// Seed of the rig placement and lenses (default: the take seed).
+    /// Seed of the rig placement and lenses: a shared rig, as calibrated once (default: the
+    /// object seed, a rig of the object's own that all its takes share)
     #[arg(long)]
     pub rig_seed: Option<u64>,
     /// Take number written to the session metadata.
