@@ -966,6 +966,61 @@ fn axis_uncertainty(
     )
 }
 
+/// Stretches of time the delete-one jackknife of [`jackknife_uncertainty`] leaves out in turn.
+const JACKKNIFE_BLOCKS: usize = 4;
+
+/// Delete-a-block jackknife of the axis direction and the axis line (radians, metres): the
+/// inliers are cut into [`JACKKNIFE_BLOCKS`] runs in time, the model is refined without each
+/// run in turn (from the full fit, states kept), and the spread of the refits about the full
+/// fit, `sqrt((B − 1)/B · Σ d²)`, is the uncertainty. A refit that cannot move (too few
+/// samples left) adds nothing.
+fn jackknife_uncertainty(fit: &Fitted, ctx: &Context<'_>) -> (f64, f64) {
+    let inlier_index: Vec<usize> = (0..fit.inliers.len()).filter(|&i| fit.inliers[i]).collect();
+    let blocks = JACKKNIFE_BLOCKS;
+    if inlier_index.len() < 4 * blocks {
+        return (0.0, 0.0);
+    }
+    let full_anchor = anchor_of(&fit.model, &fit.centroid, &ctx.reference_in_child);
+    let axis = fit.model.axis;
+    let (mut sum_axis, mut sum_anchor) = (0.0, 0.0);
+    for b in 0..blocks {
+        let lo = inlier_index.len() * b / blocks;
+        let hi = inlier_index.len() * (b + 1) / blocks;
+        let mut inliers = fit.inliers.clone();
+        for &i in &inlier_index[lo..hi] {
+            inliers[i] = false;
+        }
+        let mut model = fit.model;
+        let mut states = fit.states.clone();
+        let _ = lm::refine(
+            &mut model,
+            &mut states,
+            ctx.samples,
+            &inliers,
+            fit.noise,
+            &fit.centroid,
+            6,
+        );
+        let a = if model.axis.dot(&axis) < 0.0 {
+            -model.axis
+        } else {
+            model.axis
+        };
+        let angle = pokenet_geom::safe_acos(a.dot(&axis));
+        let anchor = anchor_of(&model, &fit.centroid, &ctx.reference_in_child);
+        // Distance of the refit's anchor from the full fit's axis line.
+        let d = anchor - full_anchor;
+        let off_line = (d - axis * d.dot(&axis)).norm();
+        if angle.is_finite() && off_line.is_finite() {
+            sum_axis += angle * angle;
+            sum_anchor += off_line * off_line;
+        }
+    }
+    #[allow(clippy::cast_precision_loss)]
+    let k = (blocks as f64 - 1.0) / blocks as f64;
+    ((k * sum_axis).sqrt(), (k * sum_anchor).sqrt())
+}
+
 fn finish(
     kind: JointKind,
     mut fit: Fitted,
@@ -1023,6 +1078,12 @@ fn finish(
         &fit.centroid,
         &ctx.reference_in_child,
     );
+    // Errors that stay put for a while (one marker's bias while it is the one seen, a stretch
+    // of poor views) are not in the residuals' white-noise model; the spread of refits that
+    // each leave one stretch of time out measures them.
+    let (jack_axis_rad, jack_anchor_m) = jackknife_uncertainty(&fit, ctx);
+    let axis_sigma_rad = axis_sigma_rad.max(jack_axis_rad);
+    let anchor_sigma_m = anchor_sigma_m.max(jack_anchor_m);
     let state_sigma = (scale / state_information(&fit.model, fit.noise)).sqrt();
 
     // Zero at the first sample (first inlier).

@@ -53,6 +53,10 @@ struct SimSettings {
     outlier_fraction: f64,
     /// Open in the negative direction of the generating axis.
     open_negative: bool,
+    /// From the middle sample on, the child's poses are off by this fixed offset in the child
+    /// frame (metres, and a rotation vector in radians): another marker, placed on the link with
+    /// a small error, takes over.
+    switch_bias: Option<(Vector3<f64>, Vector3<f64>)>,
 }
 
 impl SimSettings {
@@ -65,6 +69,7 @@ impl SimSettings {
             sigma_r: 0.3_f64.to_radians(),
             outlier_fraction: 0.1,
             open_negative: false,
+            switch_bias: None,
         }
     }
 }
@@ -117,7 +122,8 @@ fn simulate(settings: &SimSettings, seed: u64) -> Sim {
     let mut poses = Vec::new();
     let mut outliers = Vec::new();
     let mut states = Vec::new();
-    for &f in &prof {
+    let half = prof.len() / 2;
+    for (i, &f) in prof.iter().enumerate() {
         let q = sign * full * f;
         states.push(full * f);
         let (p, r) = match settings.kind {
@@ -140,6 +146,13 @@ fn simulate(settings: &SimSettings, seed: u64) -> Sim {
             let dr =
                 Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * settings.sigma_r;
             (p + dp, UnitQuaternion::from_scaled_axis(dr) * r)
+        };
+        let (p, r) = match settings.switch_bias {
+            Some((offset_m, turn_rad)) if i >= half => (
+                p + r * offset_m,
+                r * UnitQuaternion::from_scaled_axis(turn_rad),
+            ),
+            _ => (p, r),
         };
         outliers.push(is_outlier);
         poses.push(Transform::<ParentLink, ChildLink>::from_parts(p, r));
@@ -506,5 +519,45 @@ fn reference_point_sets_the_anchor() {
         p.dot(&axis.direction).abs() < 0.002,
         "{}",
         p.dot(&axis.direction)
+    );
+}
+
+/// Regression: a bias that switches on halfway (another marker taking over) is not white noise,
+/// and the LM covariance alone reported an axis σ far below the error it causes; the
+/// delete-a-block jackknife keeps the reported 1σ honest.
+#[test]
+fn uncertainty_stays_honest_when_a_biased_marker_takes_over_midway() {
+    let mut settings = SimSettings::new(JointKind::Revolute, true);
+    settings.outlier_fraction = 0.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    let mut within = (0, 0);
+    let trials = 24;
+    for t in 0..trials {
+        settings.switch_bias = Some((
+            random_unit(&mut rng) * 0.003,
+            random_unit(&mut rng) * 0.5_f64.to_radians(),
+        ));
+        let sim = simulate(&settings, 900 + t);
+        let fit = fit_joint(&sim.track, &FitOptions::default()).unwrap();
+        let e = evaluate(&sim, &fit);
+        assert!(e.kind_ok, "trial {t}: wrong type");
+        within.0 += usize::from(e.axis_deg <= 2.0 * e.axis_sigma_deg);
+        within.1 += usize::from(e.anchor_mm <= 2.0 * e.anchor_sigma_mm);
+        println!(
+            "trial {t}: axis {:.3}° (σ {:.3}°), anchor {:.2} mm (σ {:.2} mm)",
+            e.axis_deg, e.axis_sigma_deg, e.anchor_mm, e.anchor_sigma_mm
+        );
+    }
+    println!(
+        "within 2σ: axis {}/{trials}, anchor {}/{trials}",
+        within.0, within.1
+    );
+    assert!(
+        within.0 * 10 >= trials as usize * 8,
+        "axis σ not honest: {within:?}"
+    );
+    assert!(
+        within.1 * 10 >= trials as usize * 8,
+        "anchor σ not honest: {within:?}"
     );
 }
