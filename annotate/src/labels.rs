@@ -194,7 +194,7 @@ impl Labels {
     /// orientation; limits are the observed range (labelled so in a comment).
     #[must_use]
     pub fn to_urdf(&self) -> String {
-        let name = |s: &str| s.replace(['&', '<', '>', '"'], "_");
+        let name = urdf_name;
         let mut out = format!(
             "<?xml version=\"1.0\"?>\n<!-- {} labels of {} take {}: frame {}; limits are the observed range, not mechanical limits -->\n<robot name=\"{}\">\n",
             self.software,
@@ -224,25 +224,73 @@ impl Labels {
                 JointKind::Prismatic => "prismatic",
                 JointKind::Rigid => "fixed",
             };
-            let _ = write!(
-                out,
-                "  <joint name=\"{}\" type=\"{kind}\">\n    <parent link=\"{}\"/>\n    <child link=\"{}\"/>\n    <origin xyz=\"{:.6} {:.6} {:.6}\" rpy=\"0 0 0\"/>\n    <axis xyz=\"{:.9} {:.9} {:.9}\"/>\n    <limit lower=\"{:.6}\" upper=\"{:.6}\" effort=\"0\" velocity=\"0\"/>\n  </joint>\n",
-                name(&j.name),
-                name(&j.parent),
-                name(&j.child),
-                o[0],
-                o[1],
-                o[2],
-                j.axis[0],
-                j.axis[1],
-                j.axis[2],
-                j.observed_range[0],
-                j.observed_range[1]
+            write_urdf_joint(
+                &mut out,
+                &UrdfJoint {
+                    name: &j.name,
+                    kind,
+                    comment: None,
+                    parent: &j.parent,
+                    child: &j.child,
+                    origin_m: o,
+                    axis: j.axis,
+                    limits: j.observed_range,
+                },
             );
         }
         out.push_str("</robot>\n");
         out
     }
+}
+
+/// A URDF name or attribute value with the characters XML would choke on replaced by `_`.
+#[must_use]
+pub fn urdf_name(s: &str) -> String {
+    s.replace(['&', '<', '>', '"'], "_")
+}
+
+/// One URDF `<joint>` element: origin in the parent link's frame (rotation identity), unit axis,
+/// limits in radians or metres.
+#[derive(Debug, Clone, Copy)]
+pub struct UrdfJoint<'a> {
+    /// Joint name.
+    pub name: &'a str,
+    /// URDF joint type (`revolute`, `prismatic`, `fixed`).
+    pub kind: &'a str,
+    /// A comment written inside the element, if any.
+    pub comment: Option<&'a str>,
+    /// Parent link name.
+    pub parent: &'a str,
+    /// Child link name.
+    pub child: &'a str,
+    /// Origin, metres.
+    pub origin_m: [f64; 3],
+    /// Unit axis.
+    pub axis: [f64; 3],
+    /// Lower and upper limit.
+    pub limits: [f64; 2],
+}
+
+/// Appends `joint` to `out` as a URDF `<joint>` element (names escaped by [`urdf_name`]).
+pub fn write_urdf_joint(out: &mut String, joint: &UrdfJoint<'_>) {
+    let _ = writeln!(
+        out,
+        "  <joint name=\"{}\" type=\"{}\">",
+        urdf_name(joint.name),
+        joint.kind
+    );
+    if let Some(comment) = joint.comment {
+        let _ = writeln!(out, "    <!-- {comment} -->");
+    }
+    let [ox, oy, oz] = joint.origin_m;
+    let [ax, ay, az] = joint.axis;
+    let [lower, upper] = joint.limits;
+    let _ = write!(
+        out,
+        "    <parent link=\"{}\"/>\n    <child link=\"{}\"/>\n    <origin xyz=\"{ox:.6} {oy:.6} {oz:.6}\" rpy=\"0 0 0\"/>\n    <axis xyz=\"{ax:.9} {ay:.9} {az:.9}\"/>\n    <limit lower=\"{lower:.6}\" upper=\"{upper:.6}\" effort=\"0\" velocity=\"0\"/>\n  </joint>\n",
+        urdf_name(joint.parent),
+        urdf_name(joint.child),
+    );
 }
 
 #[cfg(test)]

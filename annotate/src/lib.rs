@@ -83,7 +83,7 @@ pub use eval::{JointEval, TakeEval, evaluate};
 pub use fit::{CandidateFit, FitOptions, JointAxis, JointFit, fit_joint};
 pub use labels::{
     InputFile, JointLabel, LABELS_SCHEMA, LABELS_VERSION, Labels, LinkLabel, OperationLabel, Qa,
-    TakeInfo,
+    TakeInfo, UrdfJoint, urdf_name, write_urdf_joint,
 };
 pub use model::JointKind;
 pub use onset::{OnsetOptions, Operation};

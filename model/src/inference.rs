@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use burn::tensor::backend::Backend;
 use serde::{Deserialize, Serialize};
 
+use pokenet_annotate::{UrdfJoint, urdf_name, write_urdf_joint};
+
 use crate::ModelError;
 use crate::data::{Normalisation, Sample, Sequence, batch};
 use crate::files::read_json;
@@ -259,7 +261,7 @@ impl Prediction {
     /// each joint's origin at its anchor (in the clip frame, rotation identity) with its axis;
     /// limits are the predicted observed range.
     pub fn to_urdf(&self) -> String {
-        let name = |s: &str| s.replace(['&', '<', '>', '"'], "_");
+        let name = urdf_name;
         let mut out = format!(
             "<?xml version=\"1.0\"?>\n<!-- PokeNet prediction for clip {}: frame = the depth camera's optical frame (OpenCV), metres; limits are the predicted observed range, not mechanical limits -->\n<robot name=\"{}\">\n  <link name=\"base\"/>\n",
             name(&self.clip_id),
@@ -273,19 +275,24 @@ impl Prediction {
                 JointType::Revolute => "revolute",
                 JointType::Prismatic => "prismatic",
             };
-            let _ = write!(
-                out,
-                "  <joint name=\"joint_{i}\" type=\"{kind}\">\n    <!-- confidence {:.3}, order score {:.3} -->\n    <parent link=\"base\"/>\n    <child link=\"part_{i}\"/>\n    <origin xyz=\"{:.6} {:.6} {:.6}\" rpy=\"0 0 0\"/>\n    <axis xyz=\"{:.9} {:.9} {:.9}\"/>\n    <limit lower=\"{:.6}\" upper=\"{:.6}\" effort=\"0\" velocity=\"0\"/>\n  </joint>\n",
-                j.confidence,
-                j.order_score,
-                j.anchor_m[0],
-                j.anchor_m[1],
-                j.anchor_m[2],
-                j.axis[0],
-                j.axis[1],
-                j.axis[2],
-                j.observed_range[0],
-                j.observed_range[1]
+            let joint_name = format!("joint_{i}");
+            let child = format!("part_{i}");
+            let comment = format!(
+                "confidence {:.3}, order score {:.3}",
+                j.confidence, j.order_score
+            );
+            write_urdf_joint(
+                &mut out,
+                &UrdfJoint {
+                    name: &joint_name,
+                    kind,
+                    comment: Some(&comment),
+                    parent: "base",
+                    child: &child,
+                    origin_m: j.anchor_m.map(f64::from),
+                    axis: j.axis.map(f64::from),
+                    limits: j.observed_range.map(f64::from),
+                },
             );
         }
         out.push_str("</robot>\n");
