@@ -11,19 +11,28 @@ use crate::inference::{Predictor, evaluate_samples};
 use crate::metrics::{Metrics, SequenceErrors, summarise};
 use crate::model::PokeNetConfig;
 use crate::training::{
-    TrainEvent, TrainOptions, TrainSummary, TrainingConfig, evaluation_samples, train,
+    Checkpointing, TrainEvent, TrainOptions, TrainSummary, TrainingConfig, evaluation_samples,
+    train,
 };
+
+/// burn's checkpointing strategy behind [`Checkpointing::Balanced`].
+type Balanced = burn::backend::autodiff::checkpoint::strategy::BalancedCheckpointing;
 
 /// The CPU backend.
 pub type Cpu = burn::backend::Flex;
 /// The CPU backend with automatic differentiation, for training.
 pub type CpuTraining = burn::backend::Autodiff<Cpu>;
+/// The same with [`Checkpointing::Balanced`]: less memory, more time, the same gradients.
+pub type CpuTrainingBalanced = burn::backend::Autodiff<Cpu, Balanced>;
 /// The GPU backend.
 #[cfg(feature = "cuda")]
 pub type Gpu = burn::backend::Cuda;
 /// The GPU backend with automatic differentiation, for training.
 #[cfg(feature = "cuda")]
 pub type GpuTraining = burn::backend::Autodiff<Gpu>;
+/// The same with [`Checkpointing::Balanced`].
+#[cfg(feature = "cuda")]
+pub type GpuTrainingBalanced = burn::backend::Autodiff<Gpu, Balanced>;
 
 /// Where to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -56,7 +65,7 @@ impl Device {
     }
 }
 
-/// Trains on `device` (see [`train`]).
+/// Trains on `device` (see [`train`]) with `options.checkpointing`.
 pub fn train_on(
     device: Device,
     corpus: &Path,
@@ -65,21 +74,32 @@ pub fn train_on(
     options: &TrainOptions,
     on_event: &mut dyn FnMut(&TrainEvent),
 ) -> Result<TrainSummary, ModelError> {
-    match device {
-        Device::Cpu => {
+    match (device, options.checkpointing) {
+        (Device::Cpu, Checkpointing::None) => {
             train::<CpuTraining>(corpus, run, config, options, &Default::default(), on_event)
         }
-        #[cfg(feature = "cuda")]
-        Device::Cuda(i) => train::<GpuTraining>(
+        (Device::Cpu, Checkpointing::Balanced) => train::<CpuTrainingBalanced>(
             corpus,
             run,
             config,
             options,
-            &burn::backend::cuda::CudaDevice::new(i),
+            &Default::default(),
             on_event,
         ),
+        #[cfg(feature = "cuda")]
+        (Device::Cuda(i), checkpointing) => {
+            let device = burn::backend::cuda::CudaDevice::new(i);
+            match checkpointing {
+                Checkpointing::None => {
+                    train::<GpuTraining>(corpus, run, config, options, &device, on_event)
+                }
+                Checkpointing::Balanced => {
+                    train::<GpuTrainingBalanced>(corpus, run, config, options, &device, on_event)
+                }
+            }
+        }
         #[cfg(not(feature = "cuda"))]
-        Device::Cuda(_) => Err(Device::no_cuda()),
+        (Device::Cuda(_), _) => Err(Device::no_cuda()),
     }
 }
 
@@ -232,32 +252,53 @@ fn predict_sequence_on(
     }
 }
 
-/// Benchmarks one configuration on `device` (see [`crate::bench::bench_config`]).
+/// Benchmarks one configuration on `device` with `checkpointing` (see
+/// [`crate::bench::bench_config`]).
 pub fn bench_on(
     device: Device,
     name: &str,
     config: &PokeNetConfig,
     batch: usize,
     steps: usize,
+    checkpointing: Checkpointing,
 ) -> Result<crate::bench::BenchFigures, ModelError> {
+    use crate::bench::bench_config;
     config.validate().map_err(ModelError::Config)?;
-    match device {
-        Device::Cpu => Ok(crate::bench::bench_config::<CpuTraining>(
+    match (device, checkpointing) {
+        (Device::Cpu, Checkpointing::None) => Ok(bench_config::<CpuTraining>(
             name,
             config,
             batch,
             steps,
+            checkpointing,
+            &Default::default(),
+        )),
+        (Device::Cpu, Checkpointing::Balanced) => Ok(bench_config::<CpuTrainingBalanced>(
+            name,
+            config,
+            batch,
+            steps,
+            checkpointing,
             &Default::default(),
         )),
         #[cfg(feature = "cuda")]
-        Device::Cuda(i) => Ok(crate::bench::bench_config::<GpuTraining>(
-            name,
-            config,
-            batch,
-            steps,
-            &burn::backend::cuda::CudaDevice::new(i),
-        )),
+        (Device::Cuda(i), _) => {
+            let device = burn::backend::cuda::CudaDevice::new(i);
+            Ok(match checkpointing {
+                Checkpointing::None => {
+                    bench_config::<GpuTraining>(name, config, batch, steps, checkpointing, &device)
+                }
+                Checkpointing::Balanced => bench_config::<GpuTrainingBalanced>(
+                    name,
+                    config,
+                    batch,
+                    steps,
+                    checkpointing,
+                    &device,
+                ),
+            })
+        }
         #[cfg(not(feature = "cuda"))]
-        Device::Cuda(_) => Err(Device::no_cuda()),
+        (Device::Cuda(_), _) => Err(Device::no_cuda()),
     }
 }

@@ -14,6 +14,7 @@ use crate::data::{Sample, Sequence, SequenceJoint, batch};
 use crate::loss::{LossConfig, loss_terms, match_batch};
 use crate::matcher::JointType;
 use crate::model::PokeNetConfig;
+use crate::training::Checkpointing;
 
 /// What one configuration measured.
 #[derive(Clone, Debug, Serialize)]
@@ -26,6 +27,8 @@ pub struct BenchFigures {
     pub points: usize,
     /// Batch size.
     pub batch: usize,
+    /// What the autodiff graph kept for the backward pass (`none`, `balanced`).
+    pub checkpointing: Checkpointing,
     /// Parameters.
     pub parameters: usize,
     /// Training steps timed (after one warm-up step).
@@ -102,12 +105,14 @@ fn reset_peak_rss() {
 }
 
 /// Measures one configuration: `steps` training steps of `batch` sequences and `steps`
-/// single-clip predictions.
+/// single-clip predictions. `checkpointing` names the strategy `B` was built with (it is only
+/// recorded).
 pub fn bench_config<B: AutodiffBackend>(
     name: &str,
     config: &PokeNetConfig,
     batch_size: usize,
     steps: usize,
+    checkpointing: Checkpointing,
     device: &B::Device,
 ) -> BenchFigures {
     reset_peak_rss();
@@ -156,6 +161,7 @@ pub fn bench_config<B: AutodiffBackend>(
         frames: config.frames,
         points: config.points,
         batch: batch_size,
+        checkpointing,
         parameters,
         steps,
         step_s: median(step_times),

@@ -149,6 +149,45 @@ pub enum TrainEvent {
     Epoch(Box<EpochLog>),
 }
 
+/// What the autodiff graph keeps for the backward pass (burn's checkpointing strategy). It
+/// changes memory and time, not the maths: the same loss and gradients up to float rounding
+/// (`model/tests/checkpointing.rs`), so it is a run option, not part of [`TrainingConfig`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Checkpointing {
+    /// Every operation keeps its inputs or output until the backward pass (burn's
+    /// `NoCheckpointing`): the fastest, and the default.
+    #[default]
+    None,
+    /// burn's `BalancedCheckpointing`: operations burn marks memory-bound (elementwise
+    /// arithmetic, `ReLU`, reshapes, selects) keep nothing and are recomputed in the backward
+    /// pass from the nearest kept compute-bound output (linear layers, means, max). In the
+    /// set abstraction only each linear layer's output stays, not batch norm's and `ReLU`'s
+    /// intermediates.
+    Balanced,
+}
+
+impl Checkpointing {
+    /// `none` or `balanced`.
+    pub fn parse(s: &str) -> Result<Self, ModelError> {
+        match s {
+            "none" => Ok(Self::None),
+            "balanced" => Ok(Self::Balanced),
+            _ => Err(ModelError::Config(format!(
+                "checkpointing {s:?}: expected none or balanced"
+            ))),
+        }
+    }
+
+    /// The name [`Checkpointing::parse`] reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Balanced => "balanced",
+        }
+    }
+}
+
 /// How to start.
 #[derive(Clone, Debug, Default)]
 pub struct TrainOptions {
@@ -157,6 +196,8 @@ pub struct TrainOptions {
     /// Stop after this many optimiser steps in this call (benchmarks, smoke tests). Steps of an
     /// unfinished epoch are not saved: a resumed run starts that epoch again.
     pub max_steps: Option<usize>,
+    /// What the autodiff graph keeps for the backward pass.
+    pub checkpointing: Checkpointing,
 }
 
 /// What a finished call reports.
@@ -542,5 +583,19 @@ mod tests {
         let c = TrainingConfig::new(PokeNetConfig::small()).with_epochs(3);
         let json = serde_json::to_string(&c).unwrap();
         assert_eq!(serde_json::from_str::<TrainingConfig>(&json).unwrap(), c);
+    }
+
+    #[test]
+    fn checkpointing_names_round_trip_and_a_bad_one_is_refused() {
+        for c in [Checkpointing::None, Checkpointing::Balanced] {
+            assert_eq!(Checkpointing::parse(c.name()).unwrap(), c);
+            assert_eq!(
+                serde_json::to_string(&c).unwrap(),
+                format!("\"{}\"", c.name())
+            );
+        }
+        assert_eq!(TrainOptions::default().checkpointing, Checkpointing::None);
+        let e = Checkpointing::parse("full").unwrap_err().to_string();
+        assert!(e.contains("full") && e.contains("balanced"), "{e}");
     }
 }

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use pokenet_model::backend::{Device, bench_on};
 use pokenet_model::model::PokeNetConfig;
+use pokenet_model::training::Checkpointing;
 
 use super::{print_json, print_text, table};
 
@@ -28,6 +29,11 @@ pub struct ModelArgs {
     /// `cpu`, or `cuda[:N]` in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// What the autodiff graph keeps for the backward pass: `none` (everything, fastest) or
+    /// `balanced` (burn's balanced checkpointing: elementwise results are recomputed in the
+    /// backward pass; less memory, more time, the same gradients).
+    #[arg(long, default_value = "none")]
+    pub checkpointing: String,
     /// Print the figures as JSON on standard output.
     #[arg(long)]
     pub json: bool,
@@ -36,6 +42,7 @@ pub struct ModelArgs {
 /// Runs `pokenet bench model`.
 pub fn run(args: &ModelArgs) -> anyhow::Result<ExitCode> {
     let device = Device::parse(&args.device)?;
+    let checkpointing = Checkpointing::parse(&args.checkpointing)?;
     let mut figures = Vec::new();
     for name in &args.configs {
         let Some(mut config) = PokeNetConfig::preset(name) else {
@@ -46,10 +53,20 @@ pub fn run(args: &ModelArgs) -> anyhow::Result<ExitCode> {
             config.points = args.points;
         }
         eprintln!(
-            "measuring {name}: T {} × N {} × batch {} …",
-            config.frames, config.points, args.batch
+            "measuring {name}: T {} × N {} × batch {}, checkpointing {} …",
+            config.frames,
+            config.points,
+            args.batch,
+            checkpointing.name()
         );
-        figures.push(bench_on(device, name, &config, args.batch, args.steps)?);
+        figures.push(bench_on(
+            device,
+            name,
+            &config,
+            args.batch,
+            args.steps,
+            checkpointing,
+        )?);
     }
     if args.json {
         print_json(&figures)?;
@@ -62,6 +79,7 @@ pub fn run(args: &ModelArgs) -> anyhow::Result<ExitCode> {
                 f.config.clone(),
                 format!("{}×{}×{}", f.batch, f.frames, f.points),
                 format!("{:.2}M", f.parameters as f64 / 1e6),
+                f.checkpointing.name().into(),
                 format!("{:.3}", f.step_s),
                 format!("{:.3}", f.sampling_s),
                 format!("{:.3}", f.infer_s),
@@ -78,13 +96,14 @@ pub fn run(args: &ModelArgs) -> anyhow::Result<ExitCode> {
                 "config",
                 "B×T×N",
                 "params",
+                "checkpointing",
                 "train step (s)",
                 "of it sampling (s)",
                 "infer/clip (s)",
                 "peak RSS (GB)"
             ],
             rows,
-            &[2, 3, 4, 5, 6],
+            &[2, 4, 5, 6, 7],
         ),
         args.device,
         args.steps

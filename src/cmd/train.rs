@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use pokenet_model::backend::{Device, train_on};
 use pokenet_model::model::PokeNetConfig;
-use pokenet_model::training::{TrainEvent, TrainOptions, TrainingConfig, run_files};
+use pokenet_model::training::{Checkpointing, TrainEvent, TrainOptions, TrainingConfig, run_files};
 
 use super::{print_json, print_text, table};
 use crate::progress;
@@ -60,6 +60,12 @@ pub struct Args {
     /// `cpu`, or `cuda[:N]` in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// What the autodiff graph keeps for the backward pass: `none` (everything, fastest) or
+    /// `balanced` (burn's balanced checkpointing: elementwise results are recomputed in the
+    /// backward pass; less memory, more time, the same gradients). Not part of the run's
+    /// configuration: a resumed run may use either.
+    #[arg(long, default_value = "none")]
+    pub checkpointing: String,
     /// Print the summary as JSON on standard output (no progress bar).
     #[arg(long)]
     pub json: bool,
@@ -83,6 +89,7 @@ pub fn model_config(name: &str) -> anyhow::Result<PokeNetConfig> {
 /// Runs `pokenet train`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let device = Device::parse(&args.device)?;
+    let checkpointing = Checkpointing::parse(&args.checkpointing)?;
     let config = if args.resume && args.out.join(run_files::CONFIG).exists() {
         // A resumed run keeps the configuration it started with.
         let path = args.out.join(run_files::CONFIG);
@@ -143,6 +150,7 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let options = TrainOptions {
         resume: args.resume,
         max_steps: args.max_steps,
+        checkpointing,
     };
     let summary = train_on(
         device,
