@@ -24,6 +24,7 @@ fn main() {
         .collect();
     files.sort();
     let mut all = CropQuality::default();
+    let mut by_category: std::collections::BTreeMap<String, CropQuality> = Default::default();
     for recording in files {
         let stem = recording.file_stem().unwrap_or_default().to_owned();
         let source = TakeSource {
@@ -35,6 +36,10 @@ fn main() {
         {
             Ok((p, Some(q))) => {
                 all.add(&q);
+                by_category
+                    .entry(p.clip.meta.category.clone())
+                    .or_default()
+                    .add(&q);
                 if std::env::var_os("CROP_CHECK_FRAMES").is_some() {
                     let truth =
                         pokenet_sim::GroundTruth::load(&pokenet_sim::truth_path(&source.recording))
@@ -93,6 +98,18 @@ fn main() {
             Ok((_, None)) => println!("{:28} no truth", stem.to_string_lossy()),
             Err(e) => println!("{:28} FAILED {e}", stem.to_string_lossy()),
         }
+    }
+    for (category, q) in &by_category {
+        println!(
+            "category {category:18} precision {:5.1} %  recall {:5.1} %{}",
+            q.precision() * 100.0,
+            q.recall() * 100.0,
+            if q.precision() < 0.95 || q.recall() < 0.9 {
+                "  FAILS"
+            } else {
+                ""
+            }
+        );
     }
     println!(
         "all: precision {:.2} %  recall {:.2} %  ({} frames)",

@@ -251,18 +251,40 @@ pub(crate) fn find_plane(
     seed: u64,
     accept: &dyn Fn(&Plane) -> bool,
 ) -> Option<FoundPlane> {
+    find_plane_seen_through(points, distance_m, 0.0, iterations, seed, accept)
+}
+
+/// [`find_plane`] for a surface nothing is seen through: a hypothesis scores its inliers less
+/// the points up to `behind_m` behind it (beyond twice `distance_m`), which it would hide if it
+/// were there. A plane cutting at a slant through two layers — a thin object's top and the
+/// support under it — has the lower layer's near part behind it and loses to the layer itself.
+/// With `behind_m` = 0 it is plain RANSAC.
+pub(crate) fn find_plane_seen_through(
+    points: &[[f32; 3]],
+    distance_m: f64,
+    behind_m: f64,
+    iterations: usize,
+    seed: u64,
+    accept: &dyn Fn(&Plane) -> bool,
+) -> Option<FoundPlane> {
     if points.len() < 3 {
         return None;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let v = |p: &[f32; 3]| Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-    let count = |plane: &Plane| {
-        points
-            .iter()
-            .filter(|p| plane.distance(p).abs() < distance_m)
-            .count()
+    let score = |plane: &Plane| {
+        let mut n = 0i64;
+        for p in points {
+            let d = plane.distance(p);
+            if d.abs() < distance_m {
+                n += 1;
+            } else if d < -2.0 * distance_m && d > -behind_m {
+                n -= 1;
+            }
+        }
+        n
     };
-    let mut best: Option<(usize, Plane)> = None;
+    let mut best: Option<(i64, Plane)> = None;
     for _ in 0..iterations {
         let [a, b, c] = [0; 3].map(|_| v(&points[rng.random_range(0..points.len())]));
         let Some(plane) = Plane::through((b - a).cross(&(c - a)), &a) else {
@@ -271,7 +293,7 @@ pub(crate) fn find_plane(
         if !accept(&plane) {
             continue;
         }
-        let n = count(&plane);
+        let n = score(&plane);
         if best.as_ref().is_none_or(|(m, _)| n > *m) {
             best = Some((n, plane));
         }

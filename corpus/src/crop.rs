@@ -8,7 +8,10 @@ use std::collections::{HashMap, HashSet};
 
 use nalgebra::Vector3;
 
-use crate::cloud::{Plane, Voxel, clusters, find_plane, not_isolated, voxel_downsample, voxel_of};
+use crate::cloud::{
+    FoundPlane, Plane, Voxel, clusters, find_plane, find_plane_seen_through, not_isolated,
+    voxel_downsample, voxel_of,
+};
 
 /// The region of a clip, in the clip frame.
 #[derive(Debug, Clone)]
@@ -383,6 +386,11 @@ impl CropRegion {
             if found.inliers < 200.max(pts.len() / 20) {
                 break;
             }
+            let found = if -found.plane.normal.y > std::f64::consts::FRAC_1_SQRT_2 {
+                support_under_thin_object(&pts, found, extent_m[2], options)
+            } else {
+                found
+            };
             let wide = found.extent_m[0] > extent_m[0] + 2.0 * options.margin_m
                 || found.extent_m[1] > extent_m[1] + 2.0 * options.margin_m;
             let behind = all
@@ -451,14 +459,16 @@ impl CropRegion {
             // A wide wall with nothing seen behind it and no seed behind it is the room's even
             // where the object stands within the margin of it (a bin against the wall).
             // An upward plane just above a support already found (by less than the object's
-            // smallest side and the margin) is the top of a thin object lying on it: nothing is
-            // seen far below it, and the support's noise spreads its inliers wide. Not the
-            // room's.
+            // smallest side and the margin, at the object) is the top of a thin object lying on
+            // it: nothing is seen far below it, and the support's noise spreads its inliers
+            // wide. Not the room's; nor one within the margin below it at the object, which is
+            // the support again (its noise beyond its band, its edge), at a slant through the
+            // thin object's top.
             let lying_on_support = faces_up
                 && planes.iter().any(|q: &Plane| {
-                    let above = found.plane.offset - q.offset;
+                    let above = q.distance(&centre) - found.plane.distance(&centre);
                     q.normal.dot(&found.plane.normal) > 0.98
-                        && above > 0.0
+                        && above > -options.margin_m
                         && above < extent_m[2] + options.margin_m
                 });
             let room = opening.is_none()
@@ -699,6 +709,44 @@ impl CropRegion {
         counts.kept = kept.len();
         (kept, is_object, counts)
     }
+}
+
+/// The support under a thin object, from an upward plane `found` by the room search: an
+/// object thinner than three times the search's tolerance (a closed laptop) has its top within
+/// reach of the support's plane, and a plane through its top and the support beyond it, at a
+/// slant, can win. Near that plane, the upward plane within 15° of it found with a tolerance
+/// of at most 0.4 of the object's thickness and nothing seen through it (see
+/// [`find_plane_seen_through`]): the lower layer, the support itself, where it has more than
+/// the object's top, where it is tilted from `found` by more than 1°.
+fn support_under_thin_object(
+    pts: &[[f32; 3]],
+    found: FoundPlane,
+    thickness_m: f64,
+    options: &CropOptions,
+) -> FoundPlane {
+    if thickness_m >= 3.0 * options.plane_distance_m {
+        return found;
+    }
+    let reach = thickness_m + 0.03;
+    let near: Vec<[f32; 3]> = pts
+        .iter()
+        .filter(|p| found.plane.distance(p).abs() < reach)
+        .copied()
+        .collect();
+    let n0 = found.plane.normal;
+    let tolerance = (0.4 * thickness_m).min(options.plane_distance_m);
+    find_plane_seen_through(
+        &near,
+        tolerance,
+        reach + 0.03,
+        2 * options.plane_iterations,
+        7,
+        &|p: &Plane| p.normal.dot(&n0) > 15f64.to_radians().cos(),
+    )
+    // Only a tilt says two layers were bridged; a plane the layer merely shifts (by its
+    // noise, where that is as wide as the tolerance) stays.
+    .filter(|support| support.plane.normal.angle(&n0) > 1f64.to_radians())
+    .unwrap_or(found)
 }
 
 /// Whether a cluster near the object is the edge of its support seen edge-on (the support's
@@ -954,6 +1002,98 @@ mod tests {
             what.push(0);
         }
         (p, what)
+    }
+
+    /// A closed laptop (0.33 × 0.25 m, 2.5 cm thick) on a table 23 cm below a level camera,
+    /// as a depth camera sees them: rays through a 320 × 240 image (f = 300 px) cast onto the
+    /// table and the laptop's top and front, depth noise σ = 0.0029 z² along the ray, nothing
+    /// read beyond 84° of incidence. The table and the laptop's top are seen at a grazing
+    /// angle, about as densely, and a plane at a slant through the laptop's top and the table
+    /// behind it fits the search's tolerance. Returns the points and what each is (0 room,
+    /// 1 laptop).
+    fn low_laptop_scene(seed: u64) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (table_y, thick) = (0.23f64, 0.025f64);
+        let (x0, x1, z0, z1) = (-0.165f64, 0.165f64, 1.55f64, 1.8f64);
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        for v in 0..240 {
+            for u in 0..320 {
+                let ray = Vector3::new(
+                    (f64::from(u) - 160.0) / 300.0,
+                    (f64::from(v) - 120.0) / 300.0,
+                    1.0,
+                );
+                // Nearest hit: the laptop's top, its front face, the table, the wall at 2.6 m.
+                let mut hits: Vec<(f64, Vector3<f64>, u8)> = Vec::new();
+                let top_y = table_y - thick;
+                if ray.y > 0.0 {
+                    let t = top_y / ray.y;
+                    let q = ray * t;
+                    if (x0..x1).contains(&q.x) && (z0..z1).contains(&q.z) {
+                        hits.push((t, Vector3::y(), 1));
+                    }
+                    let t = table_y / ray.y;
+                    let q = ray * t;
+                    if q.x.abs() < 0.4 && (1.25..2.0).contains(&q.z) {
+                        hits.push((t, Vector3::y(), 0));
+                    }
+                }
+                let t = z0;
+                let q = ray * t;
+                if (x0..x1).contains(&q.x) && (top_y..table_y).contains(&q.y) {
+                    hits.push((t, Vector3::z(), 1));
+                }
+                // The table's front edge, 4 cm thick.
+                let t = 1.25;
+                let q = ray * t;
+                if q.x.abs() < 0.4 && (table_y..table_y + 0.04).contains(&q.y) {
+                    hits.push((t, Vector3::z(), 0));
+                }
+                let t = 2.6;
+                let q = ray * t;
+                if q.y < 0.5 {
+                    hits.push((t, Vector3::z(), 0));
+                }
+                let Some(&(t, n, w)) = hits.iter().min_by(|a, b| a.0.total_cmp(&b.0)) else {
+                    continue;
+                };
+                let cos = (ray.normalize().dot(&n)).abs();
+                // Grazing dropouts: from none at 72° of incidence to all at 84°.
+                let incidence = pokenet_geom::safe_acos(cos).to_degrees();
+                if rng.random_range(72.0..84.0) < incidence {
+                    continue;
+                }
+                let z = t as f32 + depth_noise(&mut rng, 0.0029, t as f32);
+                let q = ray * f64::from(z);
+                p.push([q.x as f32, q.y as f32, q.z as f32]);
+                what.push(w);
+            }
+        }
+        (p, what)
+    }
+
+    #[test]
+    fn a_closed_laptop_seen_from_low_is_not_fitted_into_the_support() {
+        let (points, what) = low_laptop_scene(11);
+        let options = CropOptions::default();
+        // The hinge along the laptop's back edge, on the base's top.
+        let seeds = [[0.0f32, 0.212, 1.8]];
+        let region = CropRegion::plan(&seeds, [0.33, 0.25, 0.025], &points, &options);
+        let (kept, _) = region.crop(&points, &options);
+        let (precision, recall) = scores(&kept, &what, 1, 1);
+        // Measured: support 0.11° off level, precision 1.000, recall 0.816; with the plain
+        // search's support (1.9° off, through the laptop's front and the table's edge) the
+        // recall was 0.529. The rest of the front face within the band is in cells the
+        // table's points outnumber, and the top's sparse grazing points are isolated.
+        let g = region.gravity().expect("a support");
+        assert!(
+            g.angle(&Vector3::y()).to_degrees() < 0.5,
+            "the support's normal {g:?} (recall {recall:.3}): {:?}",
+            region.planes
+        );
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(recall >= 0.8, "recall {recall:.3}: {:?}", region.planes);
     }
 
     #[test]
