@@ -1,5 +1,7 @@
-//! Annotation of articulated-object demonstrations: marker tracking ([`track_take`]), the joint
-//! fitter ([`fit_joint`]) with the reader of plain pose tracks, a take's labels
+//! Annotation of articulated-object demonstrations: marker tracking ([`track_take`]), marker
+//! groups never seen together placed through their link's joint
+//! ([`stitch_detached_groups`]), the joint fitter ([`fit_joint`]) with the reader of plain pose
+//! tracks, a take's labels
 //! ([`annotate_take`], [`Labels`] with CSV and URDF exports, [`qa_pictures`]) and their
 //! evaluation against the virtual lab's truth ([`evaluate`]).
 //!
@@ -74,6 +76,7 @@ mod model;
 mod onset;
 mod pipeline;
 mod qa;
+mod stitch;
 mod track;
 mod tracking;
 
@@ -89,10 +92,13 @@ pub use model::JointKind;
 pub use onset::{OnsetOptions, Operation};
 pub use pipeline::{AnnotateOptions, TakeAnnotation, annotate_take, sha256_file};
 pub use qa::qa_pictures;
+pub use stitch::{
+    MAIN_CLEAR_MOTION, MAX_HAND_OVER_GAP_S, MAX_SPREAD_DEG, MAX_SPREAD_MM, stitch_detached_groups,
+};
 pub use track::{ChildLink, ParentLink, PoseTrack};
 pub use tracking::{
-    LinkTracking, RecordingCheck, TrackOptions, TrackedFrame, Tracking, check_recording,
-    detect_only, track_take,
+    DetachedGroup, LinkTracking, RecordingCheck, TrackOptions, TrackedFrame, Tracking,
+    check_recording, detect_only, track_take,
 };
 
 #[cfg(test)]

@@ -16,7 +16,7 @@ use crate::labels::{
 };
 use crate::{
     AnnotateError, ChildLink, FitOptions, JointFit, JointKind, ParentLink, PoseTrack, TrackOptions,
-    Tracking, fit_joint, track_take,
+    Tracking, fit_joint, stitch_detached_groups, track_take,
 };
 
 /// How a take is annotated.
@@ -90,14 +90,11 @@ fn relative_track(
     let mut poses = Vec::new();
     let mut times = Vec::new();
     // The base stands still in front of still cameras: one pose, averaged over every frame it
-    // was seen in, instead of each frame's noisy one.
+    // was seen in, instead of each frame's noisy one; it holds in the frames where the base's
+    // markers are hidden (by the hand, or by a door opened in front of them) too.
     let still = (parent == 0).then(|| static_pose(&p.poses)).flatten();
     for (f, (a, b)) in p.poses.iter().zip(&c.poses).enumerate() {
-        let a = if a.is_some() {
-            still.as_ref().or(a.as_ref())
-        } else {
-            None
-        };
+        let a = still.as_ref().or(a.as_ref());
         if let (Some(a), Some(b)) = (a, b) {
             let parent_from_child: pokenet_geom::Transform<Link, Link> = a.inverse() * *b;
             frames.push(f);
@@ -124,7 +121,7 @@ fn longest_gap<T>(poses: &[Option<T>]) -> Option<(usize, usize)> {
 
 /// A robust mean of the poses seen: the rotation that minimises the chordal distance to the
 /// others after dropping those more than 3 median deviations away, and the median translation.
-fn static_pose(
+pub(crate) fn static_pose(
     poses: &[Option<pokenet_geom::Transform<pokenet_geom::frame::Camera, Link>>],
 ) -> Option<pokenet_geom::Transform<pokenet_geom::frame::Camera, Link>> {
     let seen: Vec<_> = poses.iter().flatten().collect();
@@ -221,7 +218,7 @@ pub fn annotate_take(
         path: recording.to_owned(),
         reason: e.to_string(),
     })?;
-    let tracking = track_take(&take, rig, object, &options.track, progress)?;
+    let mut tracking = track_take(&take, rig, object, &options.track, progress)?;
     let n = tracking.frames.len();
     let bad = |reason: String| AnnotateError::Take {
         path: recording.to_owned(),
@@ -233,6 +230,8 @@ pub fn annotate_take(
     let base = 0;
     // `track_take` refuses a take whose base is never seen (`BaseNeverSeen`).
     let mut warnings = tracking.warnings.clone();
+    // Marker groups never seen together with their link's others, placed through the joint.
+    warnings.extend(stitch_detached_groups(&mut tracking, &options.fit)?);
     // Each movable link on the base first; then on another movable link when that explains its
     // motion much better (a rack riding on a door).
     let movable: Vec<usize> = (1..tracking.links.len()).collect();
@@ -350,8 +349,20 @@ pub fn annotate_take(
             ));
             continue;
         };
-        // Into the reference frame with the parent's pose at the first frame of the track.
-        let Some(reference_from_parent) = tracking.links[c.parent].poses[c.frames[0]] else {
+        // Into the reference frame with the parent's pose: the still base's (as its track was
+        // made), or a movable parent's at the first frame of the track.
+        let reference_from_parent = if c.parent == base {
+            static_pose(&tracking.links[base].poses)
+        } else {
+            tracking.links[c.parent].poses[c.frames[0]]
+        };
+        let Some(reference_from_parent) = reference_from_parent else {
+            warnings.push(format!(
+                "link {:?}: its parent {:?} has no pose to put the joint in the reference frame; \
+                 no joint labelled",
+                name_of(child),
+                name_of(c.parent)
+            ));
             continue;
         };
         let direction = reference_from_parent.transform_vector(&axis.direction.into_inner());

@@ -42,7 +42,9 @@
 //! - **Link frame** = the frame of the link's **anchor marker**: the first marker listed for
 //!   the link in the description that is seen and tied (by co-visibility, directly or through
 //!   other markers) to the largest group of the link's markers. Markers never tied to it are
-//!   left out of [`LinkTracking::link_from_marker`] and reported in [`Tracking::warnings`].
+//!   left out of [`LinkTracking::link_from_marker`]; each other group is tracked on its own in
+//!   its own frame ([`LinkTracking::detached`]) and reported in [`Tracking::warnings`], for
+//!   [`crate::stitch_detached_groups`] to place on the link through its joint.
 //! - **Poses** are `reference_from_link` ([`Transform`]`<`[`Camera`]`, `[`Link`]`>`): the
 //!   reference camera's optical frame (`OpenCV`: x right, y down, z forward), by default the
 //!   rig's first depth stream, through the rig: `reference_from_rig · rig_from_link`.
@@ -159,6 +161,28 @@ pub struct LinkTracking {
     /// Marker views dropped as inconsistent with the fused pose (over
     /// [`TrackOptions::max_reprojection_px`]).
     pub markers_rejected: usize,
+    /// Groups of the link's markers never seen together with the markers above (a door's
+    /// front and inner markers), each tracked on its own; most views first. The pipeline
+    /// places them on the link through the link's joint where it can (see
+    /// `pokenet_annotate::stitch_detached_groups`).
+    #[serde(default)]
+    pub detached: Vec<DetachedGroup>,
+}
+
+/// A group of a link's markers tracked on its own ([`LinkTracking::detached`]).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DetachedGroup {
+    /// Views of its markers.
+    pub views: usize,
+    /// Each member's pose in the group frame (the frame of its first listed marker).
+    pub group_from_marker: BTreeMap<u32, Transform<Link, Marker>>,
+    /// `reference_from_group` per frame set; `None` where the group is unseen.
+    pub poses: Vec<Option<Transform<Camera, Link>>>,
+    /// RMS reprojection error of the corners used for each pose, pixels.
+    pub rms_px: Vec<Option<f64>>,
+    /// Why the pipeline could not place it on the link, once it tried.
+    #[serde(default)]
+    pub unplaced_because: Option<String>,
 }
 
 /// What [`check_recording`] found.
@@ -700,7 +724,7 @@ fn pose_distance(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
 }
 
 /// The mean of isometries: normalised sum of sign-aligned quaternions, mean translation.
-fn mean_pose(poses: &[Isometry3<f64>]) -> Option<Isometry3<f64>> {
+pub(crate) fn mean_pose(poses: &[Isometry3<f64>]) -> Option<Isometry3<f64>> {
     let first = poses.first()?;
     let mut q = nalgebra::Vector4::zeros();
     let mut t = Vector3::zeros();
@@ -769,7 +793,16 @@ struct LinkResult {
     flips_corrected: usize,
     markers_rejected: usize,
     inset: Vec<InsetStats>,
+    detached: Vec<DetachedResult>,
     warnings: Vec<String>,
+}
+
+/// A marker group of a link never seen together with the link's tracked markers.
+struct DetachedResult {
+    views: usize,
+    group_from_marker: BTreeMap<u32, Isometry3<f64>>,
+    rig_from_group: Vec<Option<Isometry3<f64>>>,
+    rms_px: Vec<Option<f64>>,
 }
 
 /// Consensus of candidate relative poses: per co-observation a few candidates with their
@@ -875,10 +908,9 @@ struct Consensus {
 /// refinement compensates for it).
 const MAX_CROSS_CAMERA_OFFSET_S: f64 = 0.04;
 
-/// The initial constellation: `anchor_from_marker` for the markers tied to the anchor.
-fn initial_constellation(
-    input: &LinkInput<'_>,
-) -> (BTreeMap<u32, Isometry3<f64>>, Option<u32>, Vec<String>) {
+/// The link's marker groups (markers tied together by co-visibility), most views first, each
+/// with `anchor_from_marker` for its members.
+fn marker_groups(input: &LinkInput<'_>) -> (Vec<MarkerGroup>, Vec<String>) {
     let mut warnings = Vec::new();
     let mut views: BTreeMap<u32, usize> = BTreeMap::new();
     // (a, b) with a < b → per co-observation the candidate a_from_b.
@@ -926,7 +958,7 @@ fn initial_constellation(
             edges.insert(*key, (c.a_from_b, c.support));
         }
     }
-    // Connected groups of seen markers; keep the one with the most views.
+    // Connected groups of seen markers, most views first.
     let seen: Vec<u32> = input
         .markers
         .iter()
@@ -934,12 +966,12 @@ fn initial_constellation(
         .filter(|id| views.contains_key(id))
         .collect();
     let mut group_of: BTreeMap<u32, usize> = BTreeMap::new();
-    let mut groups: Vec<Vec<u32>> = Vec::new();
+    let mut members_of: Vec<Vec<u32>> = Vec::new();
     for &id in &seen {
         if group_of.contains_key(&id) {
             continue;
         }
-        let g = groups.len();
+        let g = members_of.len();
         let mut stack = vec![id];
         let mut members = Vec::new();
         group_of.insert(id, g);
@@ -959,66 +991,65 @@ fn initial_constellation(
                 }
             }
         }
-        groups.push(members);
+        members_of.push(members);
     }
-    let Some(best) = groups
-        .iter()
-        .enumerate()
-        .max_by_key(|(g, members)| {
-            (
-                members.iter().map(|m| views[m]).sum::<usize>(),
-                std::cmp::Reverse(*g),
-            )
-        })
-        .map(|(g, _)| g)
-    else {
-        return (BTreeMap::new(), None, warnings);
-    };
-    // The anchor: the first listed marker of that group.
-    let Some(anchor) = seen.iter().copied().find(|id| group_of[id] == best) else {
-        return (BTreeMap::new(), None, warnings);
-    };
-    // Maximum spanning tree from the anchor (Prim).
-    let mut placed: BTreeMap<u32, Isometry3<f64>> = BTreeMap::new();
-    placed.insert(anchor, Isometry3::identity());
-    loop {
-        // (marker to place, anchor_from_marker, support, the edge used)
-        type Step = (u32, Isometry3<f64>, usize, (u32, u32));
-        let mut next: Option<Step> = None;
-        for (&(a, b), (a_from_b, support)) in &edges {
-            let (to, from_to) = match (placed.get(&a), placed.get(&b)) {
-                (Some(anchor_from_a), None) => (b, anchor_from_a * a_from_b),
-                (None, Some(anchor_from_b)) => (a, anchor_from_b * a_from_b.inverse()),
-                _ => continue,
-            };
-            if next.is_none_or(|(_, _, s, _)| *support > s) {
-                next = Some((to, from_to, *support, (a, b)));
-            }
-        }
-        let Some((id, anchor_from_id, _, key)) = next else {
-            break;
+    let mut groups = Vec::with_capacity(members_of.len());
+    for (g, members) in members_of.iter().enumerate() {
+        // The group's anchor: its first listed marker.
+        let Some(anchor) = seen.iter().copied().find(|id| group_of[id] == g) else {
+            continue;
         };
-        if ambiguous.contains(&key) {
-            warnings.push(format!(
-                "link {:?}: the views of markers {} and {} fit two relative poses about equally \
-                 well (small markers seen still or sliding without turning, whose planar \
-                 solutions both explain their corners); the link's orientation may be off by a \
-                 planar flip. Joints relative to a still link are unaffected",
-                input.name, key.0, key.1
-            ));
+        // Maximum spanning tree from the anchor (Prim).
+        let mut placed: BTreeMap<u32, Isometry3<f64>> = BTreeMap::new();
+        placed.insert(anchor, Isometry3::identity());
+        loop {
+            // (marker to place, anchor_from_marker, support, the edge used)
+            type Step = (u32, Isometry3<f64>, usize, (u32, u32));
+            let mut next: Option<Step> = None;
+            for (&(a, b), (a_from_b, support)) in &edges {
+                let (to, from_to) = match (placed.get(&a), placed.get(&b)) {
+                    (Some(anchor_from_a), None) => (b, anchor_from_a * a_from_b),
+                    (None, Some(anchor_from_b)) => (a, anchor_from_b * a_from_b.inverse()),
+                    _ => continue,
+                };
+                if next.is_none_or(|(_, _, s, _)| *support > s) {
+                    next = Some((to, from_to, *support, (a, b)));
+                }
+            }
+            let Some((id, anchor_from_id, _, key)) = next else {
+                break;
+            };
+            if ambiguous.contains(&key) {
+                warnings.push(format!(
+                    "link {:?}: the views of markers {} and {} fit two relative poses about \
+                     equally well (small markers seen still or sliding without turning, whose \
+                     planar solutions both explain their corners); the link's orientation may be \
+                     off by a planar flip. Joints relative to a still link are unaffected",
+                    input.name, key.0, key.1
+                ));
+            }
+            placed.insert(id, anchor_from_id);
         }
-        placed.insert(id, anchor_from_id);
+        groups.push(MarkerGroup {
+            anchor,
+            placed,
+            views: members.iter().map(|m| views[m]).sum(),
+        });
     }
-    for &id in &seen {
-        if !placed.contains_key(&id) {
-            warnings.push(format!(
-                "link {:?}: marker {id} ({} views) is never seen together with marker {anchor}'s \
-                 group, so its place on the link is unknown; its views are unused",
-                input.name, views[&id]
-            ));
-        }
-    }
-    (placed, Some(anchor), warnings)
+    // Most views first; on a tie, the group of the earlier listed marker.
+    groups.sort_by_key(|g| std::cmp::Reverse(g.views));
+    (groups, warnings)
+}
+
+/// A group of a link's markers tied together by co-visibility.
+#[derive(Debug, Clone)]
+struct MarkerGroup {
+    /// The group's anchor: its first marker in the description's order.
+    anchor: u32,
+    /// `anchor_from_marker` of every member; the anchor's is the identity.
+    placed: BTreeMap<u32, Isometry3<f64>>,
+    /// Views of its members.
+    views: usize,
 }
 
 /// The terms of one frame set's views of placed markers, each view predicted at its own time.
@@ -1318,27 +1349,34 @@ fn refine_constellation(
 /// Rounds of constellation refinement and pose passes per link.
 const ROUNDS: usize = 4;
 
-fn track_link(input: &LinkInput<'_>) -> LinkResult {
-    let n = input.frames.len();
-    let (mut constellation, anchor, mut warnings) = initial_constellation(input);
+/// The pose fits of one constellation after the refinement rounds.
+struct Tracked {
+    fits: Vec<Option<Fit>>,
+    flips: usize,
+    rejected: usize,
+    inset: Vec<InsetStats>,
+}
 
-    let Some(anchor) = anchor else {
-        return LinkResult {
-            rig_from_link: vec![None; n],
-            rms_px: vec![None; n],
-            link_from_marker: constellation,
-            flips_corrected: 0,
-            markers_rejected: 0,
-            inset: vec![InsetStats::default(); input.cameras.len()],
-            warnings,
-        };
-    };
+impl Tracked {
+    fn poses(&self) -> Vec<Option<Isometry3<f64>>> {
+        self.fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect()
+    }
+}
+
+/// Tracks one constellation: a pass without motion compensation, then [`ROUNDS`] of
+/// constellation refinement and pose passes.
+fn track_constellation(
+    input: &LinkInput<'_>,
+    constellation: &mut BTreeMap<u32, Isometry3<f64>>,
+    anchor: u32,
+) -> Tracked {
+    let n = input.frames.len();
     // Pass 1 without motion compensation, with a loose threshold (views of a moving link by a
     // camera whose clock is off disagree by a few pixels until velocities are known).
     let zero = vec![Velocity::zeros(); n];
     let (mut fits, _, _, _) = pose_pass(
         input,
-        &constellation,
+        constellation,
         &zero,
         &vec![None; n],
         4.0 * input.max_px,
@@ -1351,33 +1389,81 @@ fn track_link(input: &LinkInput<'_>) -> LinkResult {
         let poses: Vec<Option<Isometry3<f64>>> =
             fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect();
         let vel = velocities(&poses, &input.times_s);
-        refine_constellation(input, &mut constellation, anchor, &fits, &vel);
+        refine_constellation(input, constellation, anchor, &fits, &vel);
         let last = round + 1 == ROUNDS;
-        let (f, fl, rj, ins) = pose_pass(input, &constellation, &vel, &poses, input.max_px, last);
+        let (f, fl, rj, ins) = pose_pass(input, constellation, &vel, &poses, input.max_px, last);
         fits = f;
         flips = fl;
         rejected = rj;
         inset = ins;
     }
-    let unplaced_views: usize = input
-        .frames
+    Tracked {
+        fits,
+        flips,
+        rejected,
+        inset,
+    }
+}
+
+fn track_link(input: &LinkInput<'_>) -> LinkResult {
+    let n = input.frames.len();
+    let (groups, mut warnings) = marker_groups(input);
+    let Some((main, others)) = groups.split_first() else {
+        return LinkResult {
+            rig_from_link: vec![None; n],
+            rms_px: vec![None; n],
+            link_from_marker: BTreeMap::new(),
+            flips_corrected: 0,
+            markers_rejected: 0,
+            inset: vec![InsetStats::default(); input.cameras.len()],
+            detached: Vec::new(),
+            warnings,
+        };
+    };
+    let anchor = main.anchor;
+    let mut constellation = main.placed.clone();
+    let tracked = track_constellation(input, &mut constellation, anchor);
+    // Groups never seen together with the link's markers: tracked on their own, so that the
+    // joint fit can place them on the link (see `stitch`).
+    let detached: Vec<DetachedResult> = others
         .iter()
-        .flatten()
-        .filter(|o| !constellation.contains_key(&o.marker))
-        .count();
-    if unplaced_views > 0 {
+        .map(|g| {
+            let mut placed = g.placed.clone();
+            let tracked = track_constellation(input, &mut placed, g.anchor);
+            let poses = tracked.poses();
+            DetachedResult {
+                rms_px: tracked
+                    .fits
+                    .iter()
+                    .map(|f| f.as_ref().map(|f| f.rms_px))
+                    .collect(),
+                views: g.views,
+                group_from_marker: placed,
+                rig_from_group: poses,
+            }
+        })
+        .collect();
+    for g in &detached {
         warnings.push(format!(
-            "link {:?}: {unplaced_views} views of markers without a place on the link were unused",
-            input.name
+            "link {:?}: markers {:?} ({} views) are never seen together with marker {anchor}'s \
+             group; they are tracked on their own",
+            input.name,
+            g.group_from_marker.keys().collect::<Vec<_>>(),
+            g.views
         ));
     }
     LinkResult {
-        rig_from_link: fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect(),
-        rms_px: fits.iter().map(|f| f.as_ref().map(|f| f.rms_px)).collect(),
+        rig_from_link: tracked.poses(),
+        rms_px: tracked
+            .fits
+            .iter()
+            .map(|f| f.as_ref().map(|f| f.rms_px))
+            .collect(),
         link_from_marker: constellation,
-        flips_corrected: flips,
-        markers_rejected: rejected,
-        inset,
+        flips_corrected: tracked.flips,
+        markers_rejected: tracked.rejected,
+        inset: tracked.inset,
+        detached,
         warnings,
     }
 }
@@ -1747,6 +1833,25 @@ pub fn track_take(
             frames_seen,
             flips_corrected: result.flips_corrected,
             markers_rejected: result.markers_rejected,
+            detached: result
+                .detached
+                .iter()
+                .map(|g| DetachedGroup {
+                    views: g.views,
+                    group_from_marker: g
+                        .group_from_marker
+                        .iter()
+                        .map(|(id, x)| (*id, Transform::from_isometry(*x)))
+                        .collect(),
+                    poses: g
+                        .rig_from_group
+                        .iter()
+                        .map(|x| x.map(|x| Transform::from_isometry(reference_from_rig * x)))
+                        .collect(),
+                    rms_px: g.rms_px.clone(),
+                    unplaced_because: None,
+                })
+                .collect(),
         });
     }
     Ok(Tracking {

@@ -1,0 +1,814 @@
+//! Placing a link's detached marker groups on the link through its joint.
+//!
+//! A door's front markers are seen while it is nearly closed and its inner markers while it
+//! is open, but maybe never both at once: the tracker cannot tie the two groups together by
+//! co-visibility ([`crate::LinkTracking::detached`]) and tracks each on its own. Both move with
+//! the same joint, though. [`stitch_detached_groups`] fits the joint to each group's track
+//! relative to the still base and takes the model (axis, anchor and states `θ`) of the
+//! *dominant* group: among those that move, the one through whose joint the most other groups
+//! can be placed; on a tie the link's own markers where they move clearly
+//! ([`MAIN_CLEAR_MOTION`] times the least motion), then a group that turns by 10° or more (a
+//! slide cannot turn it), then the one that moves most. Every other group's track is a rigid offset of
+//! it, `base_from_group(t) = J(θ(t)) · base_from_dominant(0) · dominant_from_group`, where `J`
+//! is the joint's motion. The group's own states relative to its first sighting, `φ`, come
+//! from its poses alone (its rotation about the axis, or its travel along it); only their
+//! offset to `θ` is unknown, and continuity gives it: where one group's sightings end and the
+//! other's begin within [`MAX_HAND_OVER_GAP_S`], both states are extrapolated linearly to the
+//! middle instant, and where both are seen at once they are compared directly; the median of
+//! these offsets is used. Then `dominant_from_group` is the mean over the group's frames of
+//! `(J(φ + c) · base_from_dominant(0))⁻¹ · base_from_group`, which must agree from frame to
+//! frame (within [`MAX_SPREAD_DEG`] and [`MAX_SPREAD_MM`] RMS) or the group is left out. An
+//! error in the offset only shifts the group's states; the axis and anchor come from the
+//! dominant group's fit, and the final fit over the stitched track checks them again. Where
+//! that fit chooses another joint type than the dominant group's, the placements were wrong
+//! after all and the link is left as it was tracked. Where the link's own markers cannot be
+//! placed but a dominant group can carry the link, the link is tracked by that group instead.
+//!
+//! The base stands still in front of still cameras: its groups are placed from their
+//! averaged poses.
+
+use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
+use pokenet_geom::Transform;
+use pokenet_geom::frame::{Camera, Link, Marker};
+
+use crate::pipeline::static_pose;
+use crate::{AnnotateError, FitOptions, JointFit, JointKind, PoseTrack, Tracking, fit_joint};
+
+/// Longest gap between one group's last sighting and the other's first that still ties their
+/// states, seconds.
+pub const MAX_HAND_OVER_GAP_S: f64 = 0.5;
+/// A group whose per-frame placements scatter more than this (RMS angle) about their mean is
+/// not placed, degrees.
+pub const MAX_SPREAD_DEG: f64 = 6.0;
+/// The same for the placements' positions, millimetres.
+pub const MAX_SPREAD_MM: f64 = 25.0;
+/// A group's turn at least this large outranks groups that look like sliding, radians (10°).
+const STRONG_TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
+/// The link's own markers keep the joint model when their track moves at least this many
+/// times the least motion of a joint.
+pub const MAIN_CLEAR_MOTION: f64 = 3.0;
+/// Samples on each side of a hand-over that extrapolate its states, at most.
+const SIDE_SAMPLES: usize = 4;
+/// How far back from a hand-over those samples may lie, seconds.
+const SIDE_S: f64 = 0.4;
+/// Least frame sets of a group's track relative to the base for a joint fit.
+const MIN_FIT_FRAMES: usize = 10;
+/// Least frame sets of a group's track for it to be placed at all.
+const MIN_PLACE_FRAMES: usize = 3;
+
+/// One tracked group of a link relative to the base: the link's own markers (`index` 0) or a
+/// detached group (`index` k + 1 for `detached[k]`).
+struct Piece {
+    /// `base_from_piece` per frame set.
+    relative: Vec<Option<Isometry3<f64>>>,
+    /// Centroid of its markers in its frame.
+    centroid: Point3<f64>,
+    /// The joint fit to its track, with the frame set of each sample.
+    fit: Option<(Vec<usize>, JointFit)>,
+}
+
+/// Places the detached marker groups of every link on the link where the data allow it (see
+/// the module docs), stitching their frame sets into the link's track; returns what it did
+/// as warnings. Groups it cannot place stay in `detached`, with a warning that their views are
+/// unused.
+pub fn stitch_detached_groups(
+    tracking: &mut Tracking,
+    options: &FitOptions,
+) -> Result<Vec<String>, AnnotateError> {
+    let mut warnings = Vec::new();
+    if tracking.links.is_empty() {
+        return Ok(warnings);
+    }
+    if !tracking.links[0].detached.is_empty() {
+        stitch_base(tracking, &mut warnings);
+    }
+    // The still base, in every frame set (as the joint fits take it).
+    let still = static_pose(&tracking.links[0].poses).map(|p| *p.isometry());
+    let base: Vec<Option<Isometry3<f64>>> = vec![still; tracking.frames.len()];
+    for link in 1..tracking.links.len() {
+        if !tracking.links[link].detached.is_empty() {
+            stitch_link(tracking, link, &base, options, &mut warnings)?;
+        }
+    }
+    for link in &tracking.links {
+        for g in &link.detached {
+            warnings.push(format!(
+                "link {:?}: markers {:?} ({} views) could not be placed on the link (never seen \
+                 together with its other markers{}); their views are unused",
+                link.name,
+                g.group_from_marker.keys().collect::<Vec<_>>(),
+                g.views,
+                g.unplaced_because
+                    .as_ref()
+                    .map_or(String::new(), |r| format!(", and {r}"))
+            ));
+        }
+    }
+    Ok(warnings)
+}
+
+/// The base's groups, from the averaged poses of still groups.
+fn stitch_base(tracking: &mut Tracking, warnings: &mut Vec<String>) {
+    let base = &mut tracking.links[0];
+    let Some(camera_from_base) = static_pose(&base.poses).map(|p| *p.isometry()) else {
+        return;
+    };
+    let detached = std::mem::take(&mut base.detached);
+    for g in detached {
+        let seen = g.poses.iter().flatten().count();
+        let Some(camera_from_group) = (seen >= MIN_FIT_FRAMES)
+            .then(|| static_pose(&g.poses))
+            .flatten()
+            .map(|p| *p.isometry())
+        else {
+            base.detached.push(g);
+            continue;
+        };
+        let base_from_group = camera_from_base.inverse() * camera_from_group;
+        let ids: Vec<u32> = g.group_from_marker.keys().copied().collect();
+        merge(base, &g, &base_from_group);
+        warnings.push(format!(
+            "link {:?}: markers {ids:?} ({} views), never seen together with its other markers, \
+             were placed from the still base's averaged poses",
+            base.name, g.views
+        ));
+    }
+}
+
+/// Adds a group's markers and its frame sets (where the link itself is unseen) to the link.
+fn merge(
+    link: &mut crate::LinkTracking,
+    group: &crate::tracking::DetachedGroup,
+    link_from_group: &Isometry3<f64>,
+) {
+    for (id, x) in &group.group_from_marker {
+        link.link_from_marker.insert(
+            *id,
+            Transform::<Link, Marker>::from_isometry(link_from_group * x.isometry()),
+        );
+    }
+    let group_from_link = link_from_group.inverse();
+    for (f, p) in group.poses.iter().enumerate() {
+        if link.poses[f].is_none()
+            && let Some(p) = p
+        {
+            link.poses[f] = Some(Transform::<Camera, Link>::from_isometry(
+                p.isometry() * group_from_link,
+            ));
+            link.rms_px[f] = group.rms_px[f];
+        }
+    }
+    link.frames_seen = link.poses.iter().flatten().count();
+}
+
+/// The joint's motion `J(q)` in the parent frame.
+fn motion(fit: &JointFit, q: f64) -> Option<Isometry3<f64>> {
+    let axis = fit.axis.as_ref()?;
+    match fit.kind {
+        JointKind::Rigid => None,
+        JointKind::Prismatic => Some(Isometry3::from_parts(
+            Translation3::from(axis.direction.into_inner() * q),
+            UnitQuaternion::identity(),
+        )),
+        JointKind::Revolute => Some(Isometry3::rotation_wrt_point(
+            UnitQuaternion::from_axis_angle(&axis.direction, q),
+            axis.anchor_m,
+        )),
+    }
+}
+
+/// How much a fit moves, in multiples of the least motion the fitter calls a joint.
+fn motion_score(fit: &JointFit, options: &FitOptions) -> f64 {
+    let range = fit.observed_range[1] - fit.observed_range[0];
+    match fit.kind {
+        JointKind::Rigid => 0.0,
+        JointKind::Prismatic => range / options.min_travel_m,
+        JointKind::Revolute => range / options.min_rotation_rad,
+    }
+}
+
+/// A piece's state relative to its pose `reference`, along the joint's axis: its rotation
+/// about the axis (revolute) or its travel along it (prismatic).
+fn relative_state(
+    kind: JointKind,
+    axis: &Unit<Vector3<f64>>,
+    reference: &Isometry3<f64>,
+    pose: &Isometry3<f64>,
+) -> f64 {
+    match kind {
+        JointKind::Revolute => {
+            let q = (pose * reference.inverse()).rotation;
+            let (w, v) = (q.w, q.imag());
+            let s = if w < 0.0 { -1.0 } else { 1.0 };
+            2.0 * (s * v.dot(axis)).atan2(s * w)
+        }
+        _ => (pose.translation.vector - reference.translation.vector).dot(axis),
+    }
+}
+
+/// The value at `t` of the least-squares line through `(t, v)` samples (their value for one).
+fn extrapolate(samples: &[(f64, f64)], t: f64) -> Option<f64> {
+    let n = samples.len() as f64;
+    if samples.is_empty() {
+        return None;
+    }
+    let mt = samples.iter().map(|s| s.0).sum::<f64>() / n;
+    let mv = samples.iter().map(|s| s.1).sum::<f64>() / n;
+    let stt: f64 = samples.iter().map(|s| (s.0 - mt).powi(2)).sum();
+    let stv: f64 = samples.iter().map(|s| (s.0 - mt) * (s.1 - mv)).sum();
+    let slope = if stt > 1e-12 { stv / stt } else { 0.0 };
+    Some(mv + slope * (t - mt))
+}
+
+/// The offset `c` with `θ ≈ φ + c` from hand-overs between the two state series and from
+/// frame sets where both are known; `None` where nothing ties them.
+fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> Option<f64> {
+    let mut estimates: Vec<f64> = theta
+        .iter()
+        .zip(phi)
+        .filter_map(|(a, b)| Some((*a)? - (*b)?))
+        .collect();
+    // Frame sets with exactly one of the two: (frame set, whether it is θ's).
+    let alone: Vec<(usize, bool)> = theta
+        .iter()
+        .zip(phi)
+        .enumerate()
+        .filter_map(|(f, (a, b))| match (a, b) {
+            (Some(_), None) => Some((f, true)),
+            (None, Some(_)) => Some((f, false)),
+            _ => None,
+        })
+        .collect();
+    let side = |series: &[Option<f64>], from: usize, backwards: bool| -> Vec<(f64, f64)> {
+        let t0 = times_s[from];
+        let mut out = Vec::new();
+        let mut f = from;
+        loop {
+            if (times_s[f] - t0).abs() > SIDE_S || out.len() == SIDE_SAMPLES {
+                break;
+            }
+            if let Some(v) = series[f] {
+                out.push((times_s[f], v));
+            }
+            if backwards {
+                let Some(g) = f.checked_sub(1) else { break };
+                f = g;
+            } else {
+                f += 1;
+                if f >= series.len() {
+                    break;
+                }
+            }
+        }
+        out
+    };
+    for pair in alone.windows(2) {
+        let ((a, a_theta), (b, b_theta)) = (pair[0], pair[1]);
+        let gap_s = times_s[b] - times_s[a];
+        if a_theta == b_theta || !(gap_s > 0.0 && gap_s <= MAX_HAND_OVER_GAP_S) {
+            continue;
+        }
+        let mid = 0.5 * (times_s[a] + times_s[b]);
+        let (before, after) = if a_theta { (theta, phi) } else { (phi, theta) };
+        let (Some(x), Some(y)) = (
+            extrapolate(&side(before, a, true), mid),
+            extrapolate(&side(after, b, false), mid),
+        ) else {
+            continue;
+        };
+        estimates.push(if a_theta { x - y } else { y - x });
+    }
+    if estimates.is_empty() {
+        return None;
+    }
+    estimates.sort_by(f64::total_cmp);
+    Some(estimates[estimates.len() / 2])
+}
+
+/// The RMS angle (degrees) and distance (millimetres) of poses from their mean.
+fn spread(poses: &[Isometry3<f64>], mean: &Isometry3<f64>) -> (f64, f64) {
+    let n = poses.len().max(1) as f64;
+    let (mut a2, mut d2) = (0.0, 0.0);
+    for p in poses {
+        a2 += p.rotation.angle_to(&mean.rotation).powi(2);
+        d2 += (p.translation.vector - mean.translation.vector).norm_squared();
+    }
+    ((a2 / n).sqrt().to_degrees(), (d2 / n).sqrt() * 1e3)
+}
+
+/// `dominant_from_piece` for a piece, through the dominant piece's joint; `None` where no
+/// offset ties their states or the placements disagree (with the reason).
+fn place(
+    dominant: &Piece,
+    piece: &Piece,
+    times_s: &[f64],
+) -> Result<(Isometry3<f64>, usize), String> {
+    let (frames, fit) = dominant
+        .fit
+        .as_ref()
+        .ok_or_else(|| "the moving group has no joint fit".to_string())?;
+    let axis = fit
+        .axis
+        .as_ref()
+        .ok_or_else(|| "the joint has no axis".to_string())?;
+    let n = times_s.len();
+    // base_from_dominant at state 0, from its inlier samples.
+    let mut at_zero = Vec::new();
+    let mut theta = vec![None; n];
+    for (i, &f) in frames.iter().enumerate() {
+        theta[f] = Some(fit.states[i]);
+        if fit.inliers[i]
+            && let (Some(j), Some(p)) = (motion(fit, -fit.states[i]), dominant.relative[f])
+        {
+            at_zero.push(j * p);
+        }
+    }
+    let base_from_zero =
+        crate::tracking::mean_pose(&at_zero).ok_or("the moving group has no inlier samples")?;
+    let reference = piece
+        .relative
+        .iter()
+        .flatten()
+        .next()
+        .copied()
+        .ok_or("it is never seen with the base")?;
+    let phi: Vec<Option<f64>> = piece
+        .relative
+        .iter()
+        .map(|p| p.map(|p| relative_state(fit.kind, &axis.direction, &reference, &p)))
+        .collect();
+    let c = state_offset(&theta, &phi, times_s)
+        .ok_or("no hand-over ties its state to the moving group's")?;
+    let mut placements = Vec::new();
+    for (p, q) in piece.relative.iter().zip(&phi) {
+        if let (Some(p), Some(q)) = (p, q)
+            && let Some(j) = motion(fit, q + c)
+        {
+            placements.push((j * base_from_zero).inverse() * p);
+        }
+    }
+    let x = crate::tracking::mean_pose(&placements).ok_or("it has no placements")?;
+    let (deg, mm) = spread(&placements, &x);
+    if deg > MAX_SPREAD_DEG || mm > MAX_SPREAD_MM {
+        return Err(format!(
+            "its placements on the link over {} frame sets scatter by {deg:.1}° / {mm:.0} mm RMS",
+            placements.len()
+        ));
+    }
+    Ok((x, placements.len()))
+}
+
+fn stitch_link(
+    tracking: &mut Tracking,
+    link: usize,
+    base: &[Option<Isometry3<f64>>],
+    options: &FitOptions,
+    warnings: &mut Vec<String>,
+) -> Result<(), AnnotateError> {
+    let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+    let t0 = times_ns.first().copied().unwrap_or(0);
+    let times_s: Vec<f64> = times_ns
+        .iter()
+        .map(|t| t.saturating_sub(t0) as f64 * 1e-9)
+        .collect();
+    let l = &tracking.links[link];
+    let centroid_of = |markers: &mut dyn Iterator<Item = Vector3<f64>>| {
+        let (sum, k) = markers.fold((Vector3::zeros(), 0usize), |(s, k), v| (s + v, k + 1));
+        Point3::from(sum / k.max(1) as f64)
+    };
+    let relative = |poses: &[Option<Transform<Camera, Link>>]| -> Vec<Option<Isometry3<f64>>> {
+        poses
+            .iter()
+            .zip(base)
+            .map(|(p, b)| Some(b.as_ref()?.inverse() * p.as_ref()?.isometry()))
+            .collect()
+    };
+    let mut pieces = vec![Piece {
+        relative: relative(&l.poses),
+        centroid: centroid_of(&mut l.link_from_marker.values().map(|t| t.translation_m())),
+        fit: None,
+    }];
+    for g in &l.detached {
+        pieces.push(Piece {
+            relative: relative(&g.poses),
+            centroid: centroid_of(&mut g.group_from_marker.values().map(|t| t.translation_m())),
+            fit: None,
+        });
+    }
+    for piece in &mut pieces {
+        piece.fit = fit_piece(&piece.relative, piece.centroid, &times_ns, options)?;
+    }
+    // The model: of the groups whose tracks show the motion, the one through whose joint the
+    // most other groups can be placed consistently; then the one that moves most. (A group
+    // seen over a few degrees of a door's turn looks prismatic; one seen over most of it
+    // places the others.)
+    let candidates: Vec<(usize, f64)> = pieces
+        .iter()
+        .enumerate()
+        .filter_map(|(k, p)| Some((k, motion_score(&p.fit.as_ref()?.1, options))))
+        .filter(|(_, s)| *s >= 1.0)
+        .collect();
+    if candidates.is_empty() {
+        for g in &mut tracking.links[link].detached {
+            g.unplaced_because = Some("no group's track shows the joint's motion".into());
+        }
+        return Ok(());
+    }
+    type Placements = Vec<Result<(Isometry3<f64>, usize), String>>;
+    /// Placed groups, the link's own markers moving clearly, a clear turn, motion score.
+    type Rank = (usize, bool, bool, f64);
+    let mut best: Option<(usize, Rank, Placements)> = None;
+    for &(d, score) in &candidates {
+        let placements: Placements = (0..pieces.len())
+            .map(|k| {
+                if k == d {
+                    Ok((Isometry3::identity(), 0))
+                } else if pieces[k].relative.iter().flatten().count() < MIN_PLACE_FRAMES {
+                    Err("it is seen too rarely".to_string())
+                } else {
+                    place(&pieces[d], &pieces[k], &times_s)
+                }
+            })
+            .collect();
+        let count = placements.iter().filter(|p| p.is_ok()).count();
+        // The link's own markers keep the model where they show a clear motion themselves;
+        // else a clear turn outranks what looks like sliding (a door seen over a few degrees
+        // only), since a slide cannot turn a group by STRONG_TURN_RAD.
+        let main_clear = d == 0 && score >= MAIN_CLEAR_MOTION;
+        let turns = pieces[d].fit.as_ref().is_some_and(|(_, f)| {
+            f.kind == JointKind::Revolute
+                && f.observed_range[1] - f.observed_range[0] >= STRONG_TURN_RAD
+        });
+        let key = (count, main_clear, turns, score);
+        if best.as_ref().is_none_or(|(_, k, _)| {
+            key.0 > k.0 || (key.0 == k.0 && (key.1, key.2, key.3) > (k.1, k.2, k.3))
+        }) {
+            best = Some((d, key, placements));
+        }
+    }
+    let Some((dominant, _, placements)) = best else {
+        return Ok(());
+    };
+    let mut placed: Vec<Option<Isometry3<f64>>> = vec![None; pieces.len()];
+    let mut reasons: Vec<Option<String>> = vec![None; pieces.len()];
+    let mut frame_sets = vec![0; pieces.len()];
+    for (k, p) in placements.into_iter().enumerate() {
+        match p {
+            Ok((x, n)) => {
+                placed[k] = Some(x);
+                frame_sets[k] = n;
+            }
+            Err(reason) => reasons[k] = Some(reason),
+        }
+    }
+    let kind = pieces[dominant]
+        .fit
+        .as_ref()
+        .map_or(JointKind::Rigid, |f| f.1.kind);
+    let before = tracking.links[link].clone();
+    let link_tracking = &mut tracking.links[link];
+    let name = link_tracking.name.clone();
+    let mut detached = std::mem::take(&mut link_tracking.detached);
+    // The link frame: the link's own markers' where they are placed, else the dominant
+    // group's (the link's own markers are then left out).
+    let link_from_dominant = if let Some(dominant_from_main) = placed[0] {
+        dominant_from_main.inverse()
+    } else {
+        let group = detached[dominant - 1].clone();
+        let old_ids: Vec<u32> = link_tracking.link_from_marker.keys().copied().collect();
+        warnings.push(format!(
+            "link {name:?}: its markers {old_ids:?} could not be tied to markers {:?}, which \
+             show its motion ({}); the link is tracked by the latter and the former's views are \
+             unused",
+            group.group_from_marker.keys().collect::<Vec<_>>(),
+            reasons[0].as_deref().unwrap_or("")
+        ));
+        link_tracking.link_from_marker.clear();
+        link_tracking.poses = vec![None; times_s.len()];
+        link_tracking.rms_px = vec![None; times_s.len()];
+        merge(link_tracking, &group, &Isometry3::identity());
+        Isometry3::identity()
+    };
+    // Groups by views (the dominant first): where two are seen, the first one's pose is kept.
+    let mut order: Vec<usize> = (1..pieces.len()).filter(|k| placed[*k].is_some()).collect();
+    order.sort_by_key(|k| (*k != dominant, std::cmp::Reverse(detached[k - 1].views)));
+    for &k in &order {
+        if placed[0].is_none() && k == dominant {
+            continue;
+        }
+        let Some(dominant_from_piece) = placed[k] else {
+            continue;
+        };
+        let group = &detached[k - 1];
+        let link_from_group = link_from_dominant * dominant_from_piece;
+        merge(link_tracking, group, &link_from_group);
+        warnings.push(format!(
+            "link {name:?}: markers {:?} ({} views), never seen together with its other markers, \
+             were placed on the link through its {kind} joint (the state handed over between \
+             them; placements over {} frame sets agree)",
+            group.group_from_marker.keys().collect::<Vec<_>>(),
+            group.views,
+            if k == dominant {
+                frame_sets[0]
+            } else {
+                frame_sets[k]
+            }
+        ));
+    }
+    let mut k = 0;
+    detached.retain_mut(|g| {
+        k += 1;
+        g.unplaced_because = reasons[k].take();
+        placed[k].is_none()
+    });
+    link_tracking.detached = detached;
+    // The stitched track must still look like the joint it was stitched by; else the
+    // placements were wrong after all, and the link goes back to its own markers.
+    let stitched = relative(&tracking.links[link].poses);
+    let centroid = centroid_of(
+        &mut tracking.links[link]
+            .link_from_marker
+            .values()
+            .map(|t| t.translation_m()),
+    );
+    let refit = fit_piece(&stitched, centroid, &times_ns, options)?;
+    if let Some((_, fit)) = refit
+        && fit.kind != kind
+    {
+        let mut restored = before;
+        for g in &mut restored.detached {
+            g.unplaced_because = Some(format!(
+                "the link's track stitched from them fits a {} joint, not the {kind} joint they \
+                 were placed by",
+                fit.kind
+            ));
+        }
+        tracking.links[link] = restored;
+        warnings.retain(|w| !w.starts_with(&format!("link {name:?}: ")));
+    }
+    Ok(())
+}
+
+/// The joint fit to one track relative to the base (`None` under [`MIN_FIT_FRAMES`]), with
+/// the frame set of each sample.
+fn fit_piece(
+    relative: &[Option<Isometry3<f64>>],
+    centroid: Point3<f64>,
+    times_ns: &[u64],
+    options: &FitOptions,
+) -> Result<Option<(Vec<usize>, JointFit)>, AnnotateError> {
+    let frames: Vec<usize> = (0..relative.len())
+        .filter(|&f| relative[f].is_some())
+        .collect();
+    if frames.len() < MIN_FIT_FRAMES {
+        return Ok(None);
+    }
+    let poses: Vec<Transform<crate::ParentLink, crate::ChildLink>> = frames
+        .iter()
+        .filter_map(|&f| relative[f].map(Transform::from_isometry))
+        .collect();
+    let times: Vec<i64> = frames
+        .iter()
+        .map(|&f| i64::try_from(times_ns[f]).unwrap_or(i64::MAX))
+        .collect();
+    let track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
+    let fit = fit_joint(
+        &track,
+        &FitOptions {
+            reference_point_in_child_m: Some(centroid),
+            ..options.clone()
+        },
+    )?;
+    Ok(Some((frames, fit)))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::*;
+    use crate::tracking::{DetachedGroup, LinkTracking, TrackedFrame};
+
+    /// A small deterministic jitter in [-1, 1].
+    fn jitter(k: usize) -> f64 {
+        ((k as f64 * 12.9898).sin() * 43_758.545_3).fract() * 2.0 - 1.0
+    }
+
+    /// A dishwasher-like door: opens from 2 s to 4 s to 1.4 rad, rests, closes from 6 s to 8 s.
+    /// Its front markers (the link's) are seen below 0.55 rad, its inner ones (a detached
+    /// group) above, never both; poses jitter by about 0.5 mm and 0.2°.
+    fn door_take(link_from_group: &Isometry3<f64>) -> (Tracking, Unit<Vector3<f64>>, Point3<f64>) {
+        let n = 150;
+        let times_s: Vec<f64> = (0..n).map(|f| f as f64 / 15.0).collect();
+        let angle = |t: f64| {
+            let ramp = |a: f64, b: f64| ((t - a) / (b - a)).clamp(0.0, 1.0);
+            let smooth = |x: f64| x * x * (3.0 - 2.0 * x);
+            1.4 * (smooth(ramp(2.0, 4.0)) - smooth(ramp(6.0, 8.0)))
+        };
+        let camera_from_base = Isometry3::from_parts(
+            Translation3::new(0.05, 0.1, 1.6),
+            UnitQuaternion::from_euler_angles(2.8, 0.2, 0.1),
+        );
+        let axis = Unit::new_normalize(Vector3::new(1.0, 0.02, -0.03));
+        let hinge = Point3::new(0.0, 0.3, 0.2);
+        let base_from_closed = Isometry3::from_parts(
+            Translation3::new(0.02, 0.05, 0.25),
+            UnitQuaternion::from_euler_angles(0.0, 0.1, 0.0),
+        );
+        let noisy = |x: Isometry3<f64>, k: usize| {
+            Isometry3::from_parts(
+                Translation3::new(
+                    5e-4 * jitter(6 * k),
+                    5e-4 * jitter(6 * k + 1),
+                    5e-4 * jitter(6 * k + 2),
+                ),
+                UnitQuaternion::from_scaled_axis(Vector3::new(
+                    3.5e-3 * jitter(6 * k + 3),
+                    3.5e-3 * jitter(6 * k + 4),
+                    3.5e-3 * jitter(6 * k + 5),
+                )),
+            ) * x
+        };
+        let mut base = Vec::new();
+        let mut front = Vec::new();
+        let mut inner = Vec::new();
+        for (f, &t) in times_s.iter().enumerate() {
+            let q = angle(t);
+            let turn =
+                Isometry3::rotation_wrt_point(UnitQuaternion::from_axis_angle(&axis, q), hinge);
+            let camera_from_door = camera_from_base * turn * base_from_closed;
+            base.push(Some(Transform::from_isometry(noisy(
+                camera_from_base,
+                3 * f,
+            ))));
+            let seen_front = q < 0.55;
+            front.push(
+                seen_front.then(|| Transform::from_isometry(noisy(camera_from_door, 3 * f + 1))),
+            );
+            inner.push((!seen_front).then(|| {
+                Transform::from_isometry(noisy(camera_from_door * link_from_group, 3 * f + 2))
+            }));
+        }
+        let link =
+            |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, marker: u32| LinkTracking {
+                name: name.into(),
+                rms_px: poses.iter().map(|p| p.map(|_| 0.3)).collect(),
+                frames_seen: poses.iter().flatten().count(),
+                poses,
+                link_from_marker: BTreeMap::from([(marker, Transform::identity())]),
+                seen_by: BTreeMap::new(),
+                flips_corrected: 0,
+                markers_rejected: 0,
+                detached: Vec::new(),
+            };
+        let mut door = link("door", front, 21);
+        door.detached.push(DetachedGroup {
+            views: inner.iter().flatten().count(),
+            group_from_marker: BTreeMap::from([(31, Transform::identity())]),
+            rms_px: inner.iter().map(|p| p.map(|_| 0.3)).collect(),
+            poses: inner,
+            unplaced_because: None,
+        });
+        let tracking = Tracking {
+            reference: "cam0_depth".into(),
+            frames: (0..n)
+                .map(|f| TrackedFrame {
+                    index: f,
+                    timestamp_ns: 1_000_000_000 + (times_s[f] * 1e9) as u64,
+                })
+                .collect(),
+            links: vec![link("base", base, 1), door],
+            corner_inset_px: BTreeMap::new(),
+            warnings: Vec::new(),
+        };
+        (tracking, axis, hinge)
+    }
+
+    /// Where the door's inner markers sit on it: turned over, 30 cm along it.
+    fn inner_markers_on_the_door() -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.05, -0.3, -0.02),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.1, 0.0),
+        )
+    }
+
+    #[test]
+    fn a_doors_inner_markers_never_seen_with_its_front_ones_are_placed_through_the_hinge() {
+        let link_from_group = inner_markers_on_the_door();
+        let (mut tracking, axis, hinge) = door_take(&link_from_group);
+        let seen_before = tracking.links[1].frames_seen;
+        let inner_seen = tracking.links[1].detached[0].poses.iter().flatten().count();
+        assert!(inner_seen >= 30 && seen_before + inner_seen == 150);
+        let warnings = stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        let door = &tracking.links[1];
+        assert!(door.detached.is_empty(), "{warnings:?}");
+        assert_eq!(door.frames_seen, 150);
+        let placed = door.link_from_marker[&31].isometry();
+        let (angle, dist) = (
+            placed
+                .rotation
+                .angle_to(&link_from_group.rotation)
+                .to_degrees(),
+            (placed.translation.vector - link_from_group.translation.vector).norm() * 1e3,
+        );
+        assert!(angle < 1.0 && dist < 5.0, "{angle:.2}° {dist:.1} mm");
+        // The stitched track's joint: the hinge, from both groups' frame sets.
+        let base = *door_base(&tracking).isometry();
+        let poses: Vec<Transform<crate::ParentLink, crate::ChildLink>> = door
+            .poses
+            .iter()
+            .flatten()
+            .map(|p| Transform::from_isometry(base.inverse() * p.isometry()))
+            .collect();
+        let fit = fit_joint(
+            &PoseTrack::from_poses(&poses).unwrap(),
+            &FitOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(fit.kind, JointKind::Revolute);
+        let fitted = fit.axis.unwrap();
+        let err = pokenet_geom::safe_acos(fitted.direction.dot(&axis).abs()).to_degrees();
+        assert!(err < 0.5, "axis {err:.2}°");
+        let off =
+            (fitted.anchor_m - hinge) - axis.into_inner() * (fitted.anchor_m - hinge).dot(&axis);
+        assert!(off.norm() < 0.005, "anchor {:.1} mm", off.norm() * 1e3);
+        assert!((fit.observed_range[1] - fit.observed_range[0] - 1.4).abs() < 0.05);
+    }
+
+    fn door_base(tracking: &Tracking) -> Transform<Camera, Link> {
+        static_pose(&tracking.links[0].poses).unwrap()
+    }
+
+    #[test]
+    fn a_group_whose_track_disagrees_with_the_joint_is_left_out() {
+        let link_from_group = inner_markers_on_the_door();
+        let (mut tracking, _, _) = door_take(&link_from_group);
+        // The inner group's track flips by 20° halfway through its sightings (a planar flip
+        // kept): no single place on the link explains it.
+        let flip = Isometry3::rotation(Vector3::new(0.35, 0.0, 0.0));
+        let poses = &mut tracking.links[1].detached[0].poses;
+        let seen: Vec<usize> = (0..poses.len()).filter(|&f| poses[f].is_some()).collect();
+        for &f in &seen[seen.len() / 2..] {
+            poses[f] = poses[f].map(|p| Transform::from_isometry(p.isometry() * flip));
+        }
+        let warnings = stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        assert_eq!(tracking.links[1].detached.len(), 1);
+        assert!(!tracking.links[1].link_from_marker.contains_key(&31));
+        assert!(
+            warnings
+                .iter()
+                .any(|w| w.contains("scatter") && w.contains("unused")),
+            "{warnings:?}"
+        );
+    }
+
+    #[test]
+    fn a_state_offset_is_handed_over_by_linear_extrapolation() {
+        // θ = 0.8 t seen until t = 1.0; φ = θ − 0.3 seen from t = 1.2.
+        let times_s: Vec<f64> = (0..30).map(|f| f64::from(f) / 10.0).collect();
+        let theta: Vec<Option<f64>> = times_s
+            .iter()
+            .map(|&t| (t <= 1.0 + 1e-9).then_some(0.8 * t))
+            .collect();
+        let phi: Vec<Option<f64>> = times_s
+            .iter()
+            .map(|&t| (t >= 1.2 - 1e-9).then_some(0.8 * t - 0.3))
+            .collect();
+        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        assert!((c - 0.3).abs() < 1e-9, "{c}");
+        // Too far apart: nothing ties them.
+        let late: Vec<Option<f64>> = times_s
+            .iter()
+            .map(|&t| (t >= 1.7 - 1e-9).then_some(0.8 * t - 0.3))
+            .collect();
+        assert!(state_offset(&theta, &late, &times_s).is_none());
+    }
+
+    #[test]
+    fn relative_state_is_the_signed_turn_about_the_axis() {
+        let axis = Unit::new_normalize(Vector3::new(0.0, 1.0, 0.2));
+        let reference = Isometry3::from_parts(
+            Translation3::new(0.1, 0.2, 1.0),
+            UnitQuaternion::from_euler_angles(0.3, 0.1, -0.2),
+        );
+        for q in [-1.2, -0.1, 0.0, 0.4, 1.7] {
+            let turn = Isometry3::rotation_wrt_point(
+                UnitQuaternion::from_axis_angle(&axis, q),
+                Point3::new(0.5, 0.0, 1.2),
+            );
+            let s = relative_state(JointKind::Revolute, &axis, &reference, &(turn * reference));
+            assert!((s - q).abs() < 1e-9, "{q}: {s}");
+            let slide = Isometry3::from_parts(
+                Translation3::from(axis.into_inner() * q),
+                UnitQuaternion::identity(),
+            );
+            let s = relative_state(
+                JointKind::Prismatic,
+                &axis,
+                &reference,
+                &(slide * reference),
+            );
+            assert!((s - q).abs() < 1e-9, "{q}: {s}");
+        }
+    }
+}
