@@ -500,10 +500,20 @@ impl CropRegion {
             }
         }
         // The support seen at a grazing angle is too small to come first: where no room plane
-        // faces up, one more search among upward planes only (within 30° of up), below every
-        // seed.
+        // faces up within reach of the object (the object's largest side and the margin below
+        // its lowest seed: a floor further down is under the table the object stands on), one
+        // more search among upward planes only (within 30° of up), below every seed.
         let up = |p: &Plane| -p.normal.y > 0.866;
-        if !planes.iter().any(up)
+        let reach_m = extent_m[0] + options.margin_m;
+        let under_object = |p: &Plane| {
+            up(p)
+                && seeds
+                    .iter()
+                    .map(|s| p.distance(s))
+                    .fold(f64::INFINITY, f64::min)
+                    <= reach_m
+        };
+        if !planes.iter().any(under_object)
             && let Some(found) = find_plane(
                 &pts,
                 options.plane_distance_m,
@@ -512,23 +522,32 @@ impl CropRegion {
                 &up,
             )
         {
+            let found = support_under_thin_object(&pts, found, extent_m[2], options);
             let clearance = seeds
                 .iter()
                 .map(|s| found.plane.distance(s))
                 .fold(f64::INFINITY, f64::min);
-            let behind = all
+            let below =
+                |p: &&[f32; 3]| found.plane.distance(p) < -(options.plane_distance_m + 0.03);
+            let behind = all.iter().filter(below).count() as f64 / all.len().max(1) as f64;
+            // What is below it, less what an upward room plane further down takes (the floor
+            // under the table whose top this is).
+            let lower: Vec<Plane> = planes.iter().copied().filter(up).collect();
+            let left: Vec<&[f32; 3]> = all
                 .iter()
-                .filter(|p| found.plane.distance(p) < -(options.plane_distance_m + 0.03))
-                .count() as f64
-                / all.len().max(1) as f64;
+                .filter(|p| keeps(&lower, &[], p, options.plane_keep_above_m, band_cap_m))
+                .collect();
+            let behind_left =
+                left.iter().copied().filter(below).count() as f64 / left.len().max(1) as f64;
             // As a room plane of the first search: wider than the object could be or with
             // nothing seen behind (below) it — the floor far below a window — but never with
-            // most of the region below it (the object's own top, a seed on it).
+            // most of the region below it (the object's own top, a seed on it), not counting
+            // what the floor takes.
             let wide = found.extent_m[0] > extent_m[0] + 2.0 * options.margin_m;
             if found.inliers >= 200
                 && clearance > -options.plane_distance_m
                 && (wide || behind < 0.03)
-                && behind < 0.5
+                && behind_left < 0.5
             {
                 planes.push(found.plane);
             }
@@ -542,13 +561,13 @@ impl CropRegion {
             extent_m,
             object_voxels: HashSet::new(),
         };
-        let (kept, object, _) = region.select(first_frame, options);
+        // Everything the first frame keeps: the object's clusters and those near them, which
+        // are the object's too where something in front (the demonstrator's arm) splits it.
+        let (kept, _, _) = region.select(first_frame, options);
         let inv = (1.0 / options.voxel_m) as f32;
         region.object_voxels = kept
             .iter()
-            .zip(&object)
-            .filter(|(_, o)| **o)
-            .map(|(&i, _)| voxel_of(&first_frame[i], inv))
+            .map(|&i| voxel_of(&first_frame[i], inv))
             .collect();
         region
     }
@@ -1235,5 +1254,136 @@ mod tests {
             g.angle(&truth).to_degrees() < 0.5,
             "gravity {g:?}, truth {truth:?}"
         );
+    }
+
+    /// An axis-aligned rectangle of a scene: `axis` is its normal's (it lies at `lo[axis]`),
+    /// within `lo..hi` along the other two; what it is.
+    type Rect = ([f64; 3], [f64; 3], usize, u8);
+
+    /// A depth camera's points of rectangles: rays through a 320 × 320 image (f = 300 px) to
+    /// the nearest rectangle, depth noise σ = 0.0029 z² along the ray, grazing dropouts from
+    /// 72° to 84° of incidence (as `low_laptop_scene`).
+    fn cast(seed: u64, rects: &[Rect]) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut p = Vec::new();
+        let mut what = Vec::new();
+        for v in 0..320 {
+            for u in 0..320 {
+                let ray = Vector3::new(
+                    (f64::from(u) - 160.0) / 300.0,
+                    (f64::from(v) - 160.0) / 300.0,
+                    1.0,
+                );
+                let hit = rects
+                    .iter()
+                    .filter_map(|&(lo, hi, axis, w)| {
+                        let t = lo[axis] / ray[axis];
+                        let q = ray * t;
+                        let inside = (0..3).all(|k| k == axis || (lo[k]..hi[k]).contains(&q[k]));
+                        (t > 0.0 && inside).then_some((t, axis, w))
+                    })
+                    .min_by(|a, b| a.0.total_cmp(&b.0));
+                let Some((t, axis, w)) = hit else {
+                    continue;
+                };
+                let cos = (ray.normalize()[axis]).abs();
+                let incidence = pokenet_geom::safe_acos(cos).to_degrees();
+                if rng.random_range(72.0..84.0) < incidence {
+                    continue;
+                }
+                let z = t as f32 + depth_noise(&mut rng, 0.0029, t as f32);
+                let q = ray * f64::from(z);
+                p.push([q.x as f32, q.y as f32, q.z as f32]);
+                what.push(w);
+            }
+        }
+        (p, what)
+    }
+
+    /// A microwave (0.5 wide, 0.3 high, 0.4 deep; door on the left half, hinged at its left
+    /// edge; a panel on the right; its top above the camera, unseen) on a table whose top, 25 cm
+    /// below the camera, is seen at a grazing angle; the floor 60 cm further down, a wall
+    /// behind, a cupboard to the left. Closed (`open` false): an arm 45 cm in front of it hides
+    /// a strip of its front, splitting it in two. Open: the door swung 90° towards the camera,
+    /// the hand at its edge, the cavity dark. Returns the points and what each is (0 room, 1 microwave, 2 arm/hand).
+    fn microwave_on_table_scene(seed: u64, open: bool) -> (Vec<[f32; 3]>, Vec<u8>) {
+        let (front, back, top, table, floor) = (1.4, 1.8, -0.05, 0.25, 0.85);
+        let mut rects: Vec<Rect> = vec![
+            // Table top and its front edge, floor, wall.
+            ([-1.0, table, 1.2], [0.5, table, 1.9], 1, 0),
+            ([-1.0, table, 1.2], [0.5, table + 0.03, 1.2], 2, 0),
+            ([-3.0, floor, 0.5], [3.0, floor, 2.0], 1, 0),
+            ([-3.0, -2.0, 2.0], [3.0, floor, 2.0], 2, 0),
+            // A cupboard's door to the left, on the table, set back.
+            ([-1.4, -0.6, 1.7], [-0.7, table, 1.7], 2, 0),
+            // The panel, the right side.
+            ([-0.3, top, front], [-0.05, table, front], 2, 1),
+            ([-0.05, top, front], [-0.05, table, back], 0, 1),
+        ];
+        if open {
+            rects.push(([-0.55, top, front - 0.25], [-0.55, table, front], 0, 1));
+            rects.push(([-0.62, 0.0, 1.12], [-0.57, 0.1, 1.12], 2, 2));
+        } else {
+            rects.push(([-0.55, top, front], [-0.3, table, front], 2, 1));
+            rects.push(([-0.22, -0.4, 0.95], [-0.18, 0.2, 0.95], 2, 2));
+        }
+        cast(seed, &rects)
+    }
+
+    #[test]
+    fn a_table_above_a_far_floor_is_removed_and_an_arm_in_front_splits_nothing() {
+        let options = CropOptions::default();
+        // The door's hinge, at the microwave's front left edge, at its foot.
+        let seeds = [[-0.55f32, 0.25, 1.4]];
+        let (first, _) = microwave_on_table_scene(3, false);
+        let region = CropRegion::plan(&seeds, [0.5, 0.4, 0.3], &first, &options);
+        let g = region.gravity().expect("a support");
+        let table = region
+            .planes
+            .iter()
+            .find(|p| -p.normal.y > 0.99 && p.distance(&[-0.3, 0.25, 1.5]).abs() < 0.02);
+        assert!(
+            table.is_some(),
+            "the table top is a room plane: {:?}",
+            region.planes
+        );
+        // Measured: the table 1.47° off level (the grazing fit leans to its front edge);
+        // before, only the floor was a room plane and no search looked for the table.
+        assert!(g.angle(&Vector3::y()).to_degrees() < 2.0, "gravity {g:?}");
+        for (seed, open) in [(3, false), (4, true)] {
+            let (points, what) = microwave_on_table_scene(seed, open);
+            let (kept, _) = region.crop(&points, &options);
+            let (precision, recall) = scores(&kept, &what, 1, 2);
+            assert!(precision >= 0.95, "open {open}: precision {precision:.3}");
+            // Measured: closed 1.000 / 0.988, open 0.997 / 0.992; with only the first
+            // frame's object clusters as the object (not the part the arm cut off) the open
+            // door's frame kept 0.348 of the microwave.
+            assert!(recall >= 0.9, "open {open}: recall {recall:.3}");
+        }
+    }
+
+    #[test]
+    fn a_thin_objects_support_from_the_grazing_search_is_not_fitted_through_its_top() {
+        let (points, what) = low_laptop_scene(11);
+        // No room search: the support comes from the search among upward planes alone (as
+        // where the room's search spends its planes on walls and faces).
+        let options = CropOptions {
+            max_planes: 0,
+            ..CropOptions::default()
+        };
+        let seeds = [[0.0f32, 0.212, 1.8]];
+        let region = CropRegion::plan(&seeds, [0.33, 0.25, 0.025], &points, &options);
+        let (kept, _) = region.crop(&points, &options);
+        let (precision, recall) = scores(&kept, &what, 1, 1);
+        // Measured: support 0.11° off level, precision 1.000, recall 0.816; the plain fit of
+        // the grazing search gave 2.46° and recall 0.228.
+        let g = region.gravity().expect("a support");
+        assert!(
+            g.angle(&Vector3::y()).to_degrees() < 0.5,
+            "the support's normal {g:?} (recall {recall:.3}): {:?}",
+            region.planes
+        );
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(recall >= 0.8, "recall {recall:.3}");
     }
 }

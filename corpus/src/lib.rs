@@ -39,9 +39,12 @@
 //!    object lying on its support); an upward plane just above a support is the top of an
 //!    object lying on it, a plane inside an opening the object's; a wall the object is set into
 //!    (the first frame's cells off the wall form a group partly behind it: an opening) keeps
-//!    the opening's rectangle, its sides refined to a third of a cell; isolated points removed
-//!    (voxel neighbourhood count);
-//!    connected clusters at a seed or on the first frame's object voxels kept, and clusters of
+//!    the opening's rectangle, its sides refined to a third of a cell; where no upward room
+//!    plane lies within the object's largest side below it (none, or only the floor under its
+//!    table), one more search among upward planes for the support seen at a grazing angle;
+//!    isolated points removed (voxel neighbourhood count);
+//!    connected clusters at a seed or on the first frame's kept voxels (its object clusters and
+//!    those near them: an arm in front may split it) kept, and clusters of
 //!    some size whose centre is inside the object's box plus the margin (the hand and arm),
 //!    except one reaching past the object on both sides across the image with its centre
 //!    below the object's lowest point (the support's edge seen edge-on, its top hidden).
