@@ -505,34 +505,18 @@ fn predict_on_a_raw_take_annotates_it_in_process() {
 /// an unknown strategy is refused by name.
 #[test]
 fn bench_model_runs_with_balanced_checkpointing_and_refuses_unknown_strategies() {
-    let out = pokenet(&[
-        "bench",
-        "model",
-        "--configs",
-        "small",
-        "--steps",
-        "1",
-        "--batch",
-        "2",
-        "--checkpointing",
-        "balanced",
-        "--json",
-    ]);
+    let bench = |extra: &[&str]| {
+        let mut args = vec!["bench", "model", "--configs", "small", "--steps", "1"];
+        args.extend_from_slice(extra);
+        pokenet(&args)
+    };
+    let out = bench(&["--batch", "2", "--checkpointing", "balanced", "--json"]);
     let rows: Value = serde_json::from_str(&ok(&out)).unwrap();
     let row = &rows[0];
     assert_eq!(row["config"], "small");
     assert_eq!(row["checkpointing"], "balanced");
     assert!(row["step_s"].as_f64().unwrap() > 0.0);
     assert!(row["peak_rss_bytes"].as_u64().unwrap() > 0);
-    let err = fails(&pokenet(&[
-        "bench",
-        "model",
-        "--configs",
-        "small",
-        "--steps",
-        "1",
-        "--checkpointing",
-        "bogus",
-    ]));
+    let err = fails(&bench(&["--checkpointing", "bogus"]));
     assert!(err.contains("checkpointing \"bogus\""), "{err}");
 }

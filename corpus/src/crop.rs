@@ -1092,19 +1092,15 @@ mod tests {
         (p, what)
     }
 
-    #[test]
-    fn a_closed_laptop_seen_from_low_is_not_fitted_into_the_support() {
+    /// Crops `low_laptop_scene` with `options` and checks the support is level within 0.5°,
+    /// precision ≥ 0.95 and recall ≥ 0.8 on the laptop.
+    fn assert_the_low_laptops_support_is_level(options: &CropOptions) {
         let (points, what) = low_laptop_scene(11);
-        let options = CropOptions::default();
         // The hinge along the laptop's back edge, on the base's top.
         let seeds = [[0.0f32, 0.212, 1.8]];
-        let region = CropRegion::plan(&seeds, [0.33, 0.25, 0.025], &points, &options);
-        let (kept, _) = region.crop(&points, &options);
+        let region = CropRegion::plan(&seeds, [0.33, 0.25, 0.025], &points, options);
+        let (kept, _) = region.crop(&points, options);
         let (precision, recall) = scores(&kept, &what, 1, 1);
-        // Measured: support 0.11° off level, precision 1.000, recall 0.816; with the plain
-        // search's support (1.9° off, through the laptop's front and the table's edge) the
-        // recall was 0.529. The rest of the front face within the band is in cells the
-        // table's points outnumber, and the top's sparse grazing points are isolated.
         let g = region.gravity().expect("a support");
         assert!(
             g.angle(&Vector3::y()).to_degrees() < 0.5,
@@ -1113,6 +1109,15 @@ mod tests {
         );
         assert!(precision >= 0.95, "precision {precision:.3}");
         assert!(recall >= 0.8, "recall {recall:.3}: {:?}", region.planes);
+    }
+
+    #[test]
+    fn a_closed_laptop_seen_from_low_is_not_fitted_into_the_support() {
+        // Measured: support 0.11° off level, precision 1.000, recall 0.816; with the plain
+        // search's support (1.9° off, through the laptop's front and the table's edge) the
+        // recall was 0.529. The rest of the front face within the band is in cells the
+        // table's points outnumber, and the top's sparse grazing points are isolated.
+        assert_the_low_laptops_support_is_level(&CropOptions::default());
     }
 
     #[test]
@@ -1364,26 +1369,13 @@ mod tests {
 
     #[test]
     fn a_thin_objects_support_from_the_grazing_search_is_not_fitted_through_its_top() {
-        let (points, what) = low_laptop_scene(11);
         // No room search: the support comes from the search among upward planes alone (as
-        // where the room's search spends its planes on walls and faces).
-        let options = CropOptions {
+        // where the room's search spends its planes on walls and faces). Measured: support
+        // 0.11° off level, precision 1.000, recall 0.816; the plain fit of the grazing search
+        // gave 2.46° and recall 0.228.
+        assert_the_low_laptops_support_is_level(&CropOptions {
             max_planes: 0,
             ..CropOptions::default()
-        };
-        let seeds = [[0.0f32, 0.212, 1.8]];
-        let region = CropRegion::plan(&seeds, [0.33, 0.25, 0.025], &points, &options);
-        let (kept, _) = region.crop(&points, &options);
-        let (precision, recall) = scores(&kept, &what, 1, 1);
-        // Measured: support 0.11° off level, precision 1.000, recall 0.816; the plain fit of
-        // the grazing search gave 2.46° and recall 0.228.
-        let g = region.gravity().expect("a support");
-        assert!(
-            g.angle(&Vector3::y()).to_degrees() < 0.5,
-            "the support's normal {g:?} (recall {recall:.3}): {:?}",
-            region.planes
-        );
-        assert!(precision >= 0.95, "precision {precision:.3}");
-        assert!(recall >= 0.8, "recall {recall:.3}");
+        });
     }
 }
