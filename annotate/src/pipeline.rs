@@ -3,10 +3,10 @@
 
 use std::path::Path;
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use pokenet_capture::{ObjectDescription, Take};
-use pokenet_geom::Rig;
-use pokenet_geom::frame::Link;
+use pokenet_geom::frame::{Camera, Link, Marker};
+use pokenet_geom::{Rig, Transform};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -15,8 +15,8 @@ use crate::labels::{
     TakeInfo,
 };
 use crate::{
-    AnnotateError, ChildLink, FitOptions, JointFit, JointKind, ParentLink, PoseTrack, TrackOptions,
-    Tracking, fit_joint, stitch_detached_groups, track_take,
+    AnnotateError, FitOptions, JointFit, JointKind, PoseTrack, TrackOptions, Tracking, fit_joint,
+    stitch_detached_groups, track_take,
 };
 
 /// How a take is annotated.
@@ -75,34 +75,26 @@ pub fn sha256_file(path: &Path) -> Result<String, AnnotateError> {
     Ok(format!("{:x}", Sha256::digest(&bytes)))
 }
 
-/// The pose track of `child` relative to `parent`: the frames where both are seen.
-fn relative_track(
+/// `parent_from_child` per frame set for the child poses `child` (the child link's, or one
+/// of its marker groups'); `None` where either is unknown.
+pub(crate) fn relative_poses(
     tracking: &Tracking,
     parent: usize,
-    child: usize,
-) -> (
-    Vec<usize>,
-    Vec<pokenet_geom::Transform<ParentLink, ChildLink>>,
-    Vec<i64>,
-) {
-    let (p, c) = (&tracking.links[parent], &tracking.links[child]);
-    let mut frames = Vec::new();
-    let mut poses = Vec::new();
-    let mut times = Vec::new();
+    child: &[Option<Transform<Camera, Link>>],
+) -> Vec<Option<Isometry3<f64>>> {
+    let p = &tracking.links[parent];
     // The base stands still in front of still cameras: one pose, averaged over every frame it
     // was seen in, instead of each frame's noisy one; it holds in the frames where the base's
     // markers are hidden (by the hand, or by a door opened in front of them) too.
     let still = (parent == 0).then(|| static_pose(&p.poses)).flatten();
-    for (f, (a, b)) in p.poses.iter().zip(&c.poses).enumerate() {
-        let a = still.as_ref().or(a.as_ref());
-        if let (Some(a), Some(b)) = (a, b) {
-            let parent_from_child: pokenet_geom::Transform<Link, Link> = a.inverse() * *b;
-            frames.push(f);
-            poses.push(parent_from_child.relabel());
-            times.push(i64::try_from(tracking.frames[f].timestamp_ns).unwrap_or(i64::MAX));
-        }
-    }
-    (frames, poses, times)
+    p.poses
+        .iter()
+        .zip(child)
+        .map(|(a, b)| {
+            let a = still.as_ref().or(a.as_ref())?;
+            Some(a.isometry().inverse() * b.as_ref()?.isometry())
+        })
+        .collect()
 }
 
 /// The longest run of frame sets without a pose between two with one: the frame sets that
@@ -122,8 +114,8 @@ fn longest_gap<T>(poses: &[Option<T>]) -> Option<(usize, usize)> {
 /// A robust mean of the poses seen: the rotation that minimises the chordal distance to the
 /// others after dropping those more than 3 median deviations away, and the median translation.
 pub(crate) fn static_pose(
-    poses: &[Option<pokenet_geom::Transform<pokenet_geom::frame::Camera, Link>>],
-) -> Option<pokenet_geom::Transform<pokenet_geom::frame::Camera, Link>> {
+    poses: &[Option<Transform<Camera, Link>>],
+) -> Option<Transform<Camera, Link>> {
     let seen: Vec<_> = poses.iter().flatten().collect();
     if seen.is_empty() {
         return None;
@@ -156,7 +148,7 @@ pub(crate) fn static_pose(
         }
     }
     let r = nalgebra::Rotation3::from_matrix(&sum);
-    Some(pokenet_geom::Transform::from_parts(
+    Some(Transform::from_parts(
         t,
         nalgebra::UnitQuaternion::from_rotation_matrix(&r),
     ))
@@ -175,32 +167,67 @@ fn fit_on(
     child: usize,
     options: &FitOptions,
 ) -> Result<Option<Candidate>, AnnotateError> {
-    let centroid = marker_centroid(tracking, child);
-    let (frames, poses, times) = relative_track(tracking, parent, child);
-    if frames.len() < 10 {
-        return Ok(None);
-    }
-    let track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
-    let options = FitOptions {
-        reference_point_in_child_m: Some(centroid),
-        ..options.clone()
-    };
-    let fit = fit_joint(&track, &options)?;
-    Ok(Some(Candidate {
-        parent,
-        frames,
-        fit,
-    }))
+    let link = &tracking.links[child];
+    let centroid = centroid_m(link.link_from_marker.values());
+    let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+    let relative = relative_poses(tracking, parent, &link.poses);
+    Ok(
+        fit_relative(&relative, centroid, &times_ns, options)?.map(|(frames, fit)| Candidate {
+            parent,
+            frames,
+            fit,
+        }),
+    )
 }
 
-/// Centroid of a link's markers, in the link frame.
-fn marker_centroid(tracking: &Tracking, link: usize) -> Point3<f64> {
-    let markers = &tracking.links[link].link_from_marker;
-    if markers.is_empty() {
+/// Least poses of a relative track for a joint fit.
+pub(crate) const MIN_FIT_FRAMES: usize = 10;
+
+/// The joint fit to a relative track (`parent_from_child` per frame set; `None` with fewer than
+/// [`MIN_FIT_FRAMES`] poses), with the frame set of each sample; the anchor is the axis point
+/// nearest `centroid` (in the child frame).
+pub(crate) fn fit_relative(
+    relative: &[Option<Isometry3<f64>>],
+    centroid: Point3<f64>,
+    times_ns: &[u64],
+    options: &FitOptions,
+) -> Result<Option<(Vec<usize>, JointFit)>, AnnotateError> {
+    let frames: Vec<usize> = (0..relative.len())
+        .filter(|&f| relative[f].is_some())
+        .collect();
+    if frames.len() < MIN_FIT_FRAMES {
+        return Ok(None);
+    }
+    let poses: Vec<Transform<crate::ParentLink, crate::ChildLink>> = frames
+        .iter()
+        .filter_map(|&f| relative[f].map(Transform::from_isometry))
+        .collect();
+    let times: Vec<i64> = frames
+        .iter()
+        .map(|&f| i64::try_from(times_ns[f]).unwrap_or(i64::MAX))
+        .collect();
+    let track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
+    let fit = fit_joint(
+        &track,
+        &FitOptions {
+            reference_point_in_child_m: Some(centroid),
+            ..options.clone()
+        },
+    )?;
+    Ok(Some((frames, fit)))
+}
+
+/// Centroid of markers' positions in their link (or group) frame; the origin for none.
+pub(crate) fn centroid_m<'a>(
+    link_from_marker: impl Iterator<Item = &'a Transform<Link, Marker>>,
+) -> Point3<f64> {
+    let (sum, n) = link_from_marker.fold((Vector3::zeros(), 0usize), |(s, n), t| {
+        (s + t.translation_m(), n + 1)
+    });
+    if n == 0 {
         return Point3::origin();
     }
-    let sum: Vector3<f64> = markers.values().map(|t| t.translation_m()).sum();
-    Point3::from(sum / markers.len() as f64)
+    Point3::from(sum / n as f64)
 }
 
 /// Annotates one take: tracks the links, chooses each movable link's parent (the base, or the

@@ -31,8 +31,8 @@ use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 use pokenet_geom::Transform;
 use pokenet_geom::frame::{Camera, Link, Marker};
 
-use crate::pipeline::static_pose;
-use crate::{AnnotateError, FitOptions, JointFit, JointKind, PoseTrack, Tracking, fit_joint};
+use crate::pipeline::{MIN_FIT_FRAMES, centroid_m, fit_relative, relative_poses, static_pose};
+use crate::{AnnotateError, FitOptions, JointFit, JointKind, Tracking};
 
 /// Longest gap between one group's last sighting and the other's first that still ties their
 /// states, seconds.
@@ -51,8 +51,6 @@ pub const MAIN_CLEAR_MOTION: f64 = 3.0;
 const SIDE_SAMPLES: usize = 4;
 /// How far back from a hand-over those samples may lie, seconds.
 const SIDE_S: f64 = 0.4;
-/// Least frame sets of a group's track relative to the base for a joint fit.
-const MIN_FIT_FRAMES: usize = 10;
 /// Least frame sets of a group's track for it to be placed at all.
 const MIN_PLACE_FRAMES: usize = 3;
 
@@ -82,12 +80,9 @@ pub fn stitch_detached_groups(
     if !tracking.links[0].detached.is_empty() {
         stitch_base(tracking, &mut warnings);
     }
-    // The still base, in every frame set (as the joint fits take it).
-    let still = static_pose(&tracking.links[0].poses).map(|p| *p.isometry());
-    let base: Vec<Option<Isometry3<f64>>> = vec![still; tracking.frames.len()];
     for link in 1..tracking.links.len() {
         if !tracking.links[link].detached.is_empty() {
-            stitch_link(tracking, link, &base, options, &mut warnings)?;
+            stitch_link(tracking, link, options, &mut warnings)?;
         }
     }
     for link in &tracking.links {
@@ -361,7 +356,6 @@ fn place(
 fn stitch_link(
     tracking: &mut Tracking,
     link: usize,
-    base: &[Option<Isometry3<f64>>],
     options: &FitOptions,
     warnings: &mut Vec<String>,
 ) -> Result<(), AnnotateError> {
@@ -372,31 +366,20 @@ fn stitch_link(
         .map(|t| t.saturating_sub(t0) as f64 * 1e-9)
         .collect();
     let l = &tracking.links[link];
-    let centroid_of = |markers: &mut dyn Iterator<Item = Vector3<f64>>| {
-        let (sum, k) = markers.fold((Vector3::zeros(), 0usize), |(s, k), v| (s + v, k + 1));
-        Point3::from(sum / k.max(1) as f64)
-    };
-    let relative = |poses: &[Option<Transform<Camera, Link>>]| -> Vec<Option<Isometry3<f64>>> {
-        poses
-            .iter()
-            .zip(base)
-            .map(|(p, b)| Some(b.as_ref()?.inverse() * p.as_ref()?.isometry()))
-            .collect()
-    };
     let mut pieces = vec![Piece {
-        relative: relative(&l.poses),
-        centroid: centroid_of(&mut l.link_from_marker.values().map(|t| t.translation_m())),
+        relative: relative_poses(tracking, 0, &l.poses),
+        centroid: centroid_m(l.link_from_marker.values()),
         fit: None,
     }];
     for g in &l.detached {
         pieces.push(Piece {
-            relative: relative(&g.poses),
-            centroid: centroid_of(&mut g.group_from_marker.values().map(|t| t.translation_m())),
+            relative: relative_poses(tracking, 0, &g.poses),
+            centroid: centroid_m(g.group_from_marker.values()),
             fit: None,
         });
     }
     for piece in &mut pieces {
-        piece.fit = fit_piece(&piece.relative, piece.centroid, &times_ns, options)?;
+        piece.fit = fit_relative(&piece.relative, piece.centroid, &times_ns, options)?;
     }
     // The model: of the groups whose tracks show the motion, the one through whose joint the
     // most other groups can be placed consistently; then the one that moves most. (A group
@@ -524,14 +507,9 @@ fn stitch_link(
     link_tracking.detached = detached;
     // The stitched track must still look like the joint it was stitched by; else the
     // placements were wrong after all, and the link goes back to its own markers.
-    let stitched = relative(&tracking.links[link].poses);
-    let centroid = centroid_of(
-        &mut tracking.links[link]
-            .link_from_marker
-            .values()
-            .map(|t| t.translation_m()),
-    );
-    let refit = fit_piece(&stitched, centroid, &times_ns, options)?;
+    let stitched = relative_poses(tracking, 0, &tracking.links[link].poses);
+    let centroid = centroid_m(tracking.links[link].link_from_marker.values());
+    let refit = fit_relative(&stitched, centroid, &times_ns, options)?;
     if let Some((_, fit)) = refit
         && fit.kind != kind
     {
@@ -549,45 +527,13 @@ fn stitch_link(
     Ok(())
 }
 
-/// The joint fit to one track relative to the base (`None` under [`MIN_FIT_FRAMES`]), with
-/// the frame set of each sample.
-fn fit_piece(
-    relative: &[Option<Isometry3<f64>>],
-    centroid: Point3<f64>,
-    times_ns: &[u64],
-    options: &FitOptions,
-) -> Result<Option<(Vec<usize>, JointFit)>, AnnotateError> {
-    let frames: Vec<usize> = (0..relative.len())
-        .filter(|&f| relative[f].is_some())
-        .collect();
-    if frames.len() < MIN_FIT_FRAMES {
-        return Ok(None);
-    }
-    let poses: Vec<Transform<crate::ParentLink, crate::ChildLink>> = frames
-        .iter()
-        .filter_map(|&f| relative[f].map(Transform::from_isometry))
-        .collect();
-    let times: Vec<i64> = frames
-        .iter()
-        .map(|&f| i64::try_from(times_ns[f]).unwrap_or(i64::MAX))
-        .collect();
-    let track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
-    let fit = fit_joint(
-        &track,
-        &FitOptions {
-            reference_point_in_child_m: Some(centroid),
-            ..options.clone()
-        },
-    )?;
-    Ok(Some((frames, fit)))
-}
-
 #[cfg(test)]
 mod tests {
     use std::collections::BTreeMap;
 
     use super::*;
     use crate::tracking::{DetachedGroup, LinkTracking, TrackedFrame};
+    use crate::{PoseTrack, fit_joint};
 
     /// A small deterministic jitter in [-1, 1].
     fn jitter(k: usize) -> f64 {

@@ -1023,6 +1023,25 @@ mod tests {
         (p, what)
     }
 
+    /// A depth camera's return along `ray` hitting a surface with unit `normal` at ray
+    /// parameter `t`: none for grazing dropouts (from none at 72° of incidence to all at 84°),
+    /// else the point with depth noise σ = 0.0029 z² along the ray.
+    fn depth_return(
+        rng: &mut ChaCha8Rng,
+        ray: &Vector3<f64>,
+        t: f64,
+        normal: &Vector3<f64>,
+    ) -> Option<[f32; 3]> {
+        let cos = (ray.normalize().dot(normal)).abs();
+        let incidence = pokenet_geom::safe_acos(cos).to_degrees();
+        if rng.random_range(72.0..84.0) < incidence {
+            return None;
+        }
+        let z = t as f32 + depth_noise(rng, 0.0029, t as f32);
+        let q = ray * f64::from(z);
+        Some([q.x as f32, q.y as f32, q.z as f32])
+    }
+
     /// A closed laptop (0.33 × 0.25 m, 2.5 cm thick) on a table 23 cm below a level camera,
     /// as a depth camera sees them: rays through a 320 × 240 image (f = 300 px) cast onto the
     /// table and the laptop's top and front, depth noise σ = 0.0029 z² along the ray, nothing
@@ -1077,16 +1096,10 @@ mod tests {
                 let Some(&(t, n, w)) = hits.iter().min_by(|a, b| a.0.total_cmp(&b.0)) else {
                     continue;
                 };
-                let cos = (ray.normalize().dot(&n)).abs();
-                // Grazing dropouts: from none at 72° of incidence to all at 84°.
-                let incidence = pokenet_geom::safe_acos(cos).to_degrees();
-                if rng.random_range(72.0..84.0) < incidence {
-                    continue;
+                if let Some(q) = depth_return(&mut rng, &ray, t, &n) {
+                    p.push(q);
+                    what.push(w);
                 }
-                let z = t as f32 + depth_noise(&mut rng, 0.0029, t as f32);
-                let q = ray * f64::from(z);
-                p.push([q.x as f32, q.y as f32, q.z as f32]);
-                what.push(w);
             }
         }
         (p, what)
@@ -1291,15 +1304,12 @@ mod tests {
                 let Some((t, axis, w)) = hit else {
                     continue;
                 };
-                let cos = (ray.normalize()[axis]).abs();
-                let incidence = pokenet_geom::safe_acos(cos).to_degrees();
-                if rng.random_range(72.0..84.0) < incidence {
-                    continue;
+                let mut normal = Vector3::zeros();
+                normal[axis] = 1.0;
+                if let Some(q) = depth_return(&mut rng, &ray, t, &normal) {
+                    p.push(q);
+                    what.push(w);
                 }
-                let z = t as f32 + depth_noise(&mut rng, 0.0029, t as f32);
-                let q = ray * f64::from(z);
-                p.push([q.x as f32, q.y as f32, q.z as f32]);
-                what.push(w);
             }
         }
         (p, what)

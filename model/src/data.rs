@@ -390,9 +390,9 @@ pub(crate) mod tests {
         assert_eq!(frame_indices(12, 12), (0..12).collect::<Vec<_>>());
     }
 
-    #[test]
-    fn augmentation_moves_labels_with_points() {
-        let seq = sequence("a", 3, 64, 4);
+    /// A sequence's sample (small configuration, 64 points, 3 frames) and the same sample
+    /// augmented by rotation and scale only (no dropout or jitter, seed 7), with that setting.
+    fn rotated_and_scaled(seq: &Sequence) -> (Sample, Sample, AugmentConfig) {
         let config = PokeNetConfig::small().with_points(64).with_frames(3);
         let plain = seq.to_sample(&config, None).unwrap();
         let mut aug = plain.clone();
@@ -402,6 +402,13 @@ pub(crate) mod tests {
             ..AugmentConfig::default()
         };
         aug.augment(&a, &mut rng_for(7, 0, 0));
+        (plain, aug, a)
+    }
+
+    #[test]
+    fn augmentation_moves_labels_with_points() {
+        let seq = sequence("a", 3, 64, 4);
+        let (plain, aug, a) = rotated_and_scaled(&seq);
         // Distances from points to each joint's axis line are preserved up to the common scale.
         let scale = plain.normalisation.scale_m / aug.normalisation.scale_m;
         for (j0, j1) in plain.joints.iter().zip(&aug.joints) {
@@ -426,16 +433,8 @@ pub(crate) mod tests {
         let g = [0.0, c, -s];
         let mut seq = sequence("a", 3, 64, 4);
         seq.gravity = Some(g);
-        let config = PokeNetConfig::small().with_points(64).with_frames(3);
-        let plain = seq.to_sample(&config, None).unwrap();
+        let (plain, aug, _) = rotated_and_scaled(&seq);
         assert_eq!(plain.gravity, Some(g));
-        let mut aug = plain.clone();
-        let a = AugmentConfig {
-            dropout: 0.0,
-            jitter: 0.0,
-            ..AugmentConfig::default()
-        };
-        aug.augment(&a, &mut rng_for(7, 0, 0));
         let scale = plain.normalisation.scale_m / aug.normalisation.scale_m;
         let dot = |p: [f32; 3], q: [f32; 3]| p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
         let mut y_moved = 0.0f32;
