@@ -39,7 +39,8 @@
 //!    object lying on its support); an upward plane just above a support is the top of an
 //!    object lying on it, a plane inside an opening the object's; a wall the object is set into
 //!    (the first frame's cells off the wall form a group partly behind it: an opening) keeps
-//!    the opening's rectangle, its sides refined to a third of a cell; where no upward room
+//!    the opening's rectangle, upright in the room (up from the support where one is found,
+//!    else the camera's −y), its sides refined to a third of a cell; where no upward room
 //!    plane lies within the object's largest side below it (none, or only the floor under its
 //!    table), one more search among upward planes for the support seen at a grazing angle;
 //!    isolated points removed (voxel neighbourhood count);
