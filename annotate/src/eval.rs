@@ -56,6 +56,30 @@ fn point_line_distance(p: &Point3<f64>, a: &Point3<f64>, d: &Vector3<f64>) -> f6
     (v - d * v.dot(d)).norm()
 }
 
+/// Mean |state error| over a label's inlier frames (radians or metres). The truth is taken
+/// relative to the frame the label is zero at, its first inlier (the labels' convention), and
+/// signed by the axes (`sign`). `None` where nothing can be compared.
+fn mean_state_error(
+    states: &[Option<f64>],
+    inlier: &[bool],
+    sign: f64,
+    truth_at: impl Fn(usize) -> Option<f64>,
+) -> Option<f64> {
+    let first = states
+        .iter()
+        .zip(inlier)
+        .position(|(q, &inlier)| q.is_some() && inlier)?;
+    let t0 = truth_at(first)?;
+    let errs: Vec<f64> = states
+        .iter()
+        .enumerate()
+        .filter(|(f, _)| inlier.get(*f).copied().unwrap_or(false))
+        .filter_map(|(f, q)| Some((q.as_ref()? - sign * (truth_at(f)? - t0)).abs()))
+        .collect();
+    #[allow(clippy::cast_precision_loss)]
+    (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64)
+}
+
 /// Compares one take's labels with its ground truth.
 #[must_use]
 pub fn evaluate(labels: &Labels, truth: &GroundTruth) -> Option<TakeEval> {
@@ -106,30 +130,15 @@ pub fn evaluate(labels: &Labels, truth: &GroundTruth) -> Option<TakeEval> {
                         * 1000.0,
                 );
             }
-            // States: zero at the label's first frame, sign from the axes.
             let sign = dot.signum();
-            let first = l.states.iter().position(Option::is_some);
-            if let Some(first) = first
-                && let Some(t0) = truth_states(first, ji)
-            {
-                let errs: Vec<f64> = l
-                    .states
-                    .iter()
-                    .enumerate()
-                    .filter(|(f, _)| l.inlier.get(*f).copied().unwrap_or(false))
-                    .filter_map(|(f, q)| {
-                        Some((q.as_ref()? - sign * (truth_states(f, ji)? - t0)).abs())
-                    })
-                    .collect();
-                if !errs.is_empty() {
-                    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-                    e.state_error = Some(if e.true_kind == JointKind::Revolute {
+            e.state_error = mean_state_error(&l.states, &l.inlier, sign, |f| truth_states(f, ji))
+                .map(|mean| {
+                    if e.true_kind == JointKind::Revolute {
                         mean.to_degrees()
                     } else {
                         mean * 1000.0
-                    });
-                }
-            }
+                    }
+                });
         }
         joints.push(e);
     }
@@ -153,4 +162,27 @@ pub fn evaluate(labels: &Labels, truth: &GroundTruth) -> Option<TakeEval> {
         order_ok: (object.joints.len() >= 2).then(|| true_order == our_order),
         joints,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mean_state_error;
+
+    #[test]
+    fn state_error_is_measured_from_the_labels_zero_frame_not_an_earlier_outlier() {
+        // The link is unseen at first, then seen as an outlier (frame 1), then its inliers
+        // start at frame 2, where the label is zero. The truth opens 0.1 rad per frame; the
+        // labels are right relative to frame 2 and off by 0.01 rad in frame 3.
+        let truth = |f: usize| Some(0.1 * f as f64);
+        let states = [None, Some(-0.5), Some(0.0), Some(0.11), Some(0.2)];
+        let inlier = [false, false, true, true, true];
+        let e = mean_state_error(&states, &inlier, 1.0, truth).unwrap();
+        assert!((e - 0.01 / 3.0).abs() < 1e-12, "{e}");
+        // An axis flipped against the truth flips the truth's states.
+        let flipped: Vec<Option<f64>> = states.iter().map(|q| q.map(|q| -q)).collect();
+        let e = mean_state_error(&flipped, &inlier, -1.0, truth).unwrap();
+        assert!((e - 0.01 / 3.0).abs() < 1e-12, "{e}");
+        // No inlier: nothing to compare.
+        assert!(mean_state_error(&states, &[false; 5], 1.0, truth).is_none());
+    }
 }

@@ -196,10 +196,11 @@ pub fn fit_joint(track: &PoseTrack, options: &FitOptions) -> Result<JointFit, An
     }
     check_options(track, options)?;
     let with_rot = track.has_orientation();
-    let samples: Vec<Sample> = (0..track.len())
+    let mut samples: Vec<Sample> = (0..track.len())
         .map(|i| Sample {
             pos: track.positions_m()[i].coords,
             rot: track.rotations().map(|r| r[i]),
+            moving: false,
         })
         .collect();
     let reference_in_child = options
@@ -218,6 +219,7 @@ pub fn fit_joint(track: &PoseTrack, options: &FitOptions) -> Result<JointFit, An
         sigma_r: options.min_sigma_rotation_rad,
     };
     let sigma0 = difference_noise(&samples, min_sigma);
+    mark_moving(&mut samples, &reference, sigma0);
     let ctx = Context {
         ln_outlier: outlier_log_density(&samples, with_rot),
         samples: &samples,
@@ -348,6 +350,33 @@ fn check_options(track: &PoseTrack, o: &FitOptions) -> Result<(), AnnotateError>
 /// Parameters counted in the BIC: the model's, the noise scales and the outlier ratio.
 fn parameter_count(kind: JointKind, with_rot: bool) -> usize {
     crate::model::n_params(kind, with_rot) + if with_rot { 2 } else { 1 } + 1
+}
+
+/// How far a sample's neighbours may lie apart, in σ of the track's difference noise per
+/// component, for the link to count as still there.
+const STILL_SIGMAS: f64 = 6.0;
+
+/// Marks the samples where the link moves: its reference point's or its orientation's change
+/// between the two neighbouring samples exceeds [`STILL_SIGMAS`] of the difference noise (√2·σ
+/// per component). Model-free, so every candidate model sees the same samples as still.
+fn mark_moving(samples: &mut [Sample], reference: &[Vector3<f64>], sigma0: Noise) {
+    let n = samples.len();
+    let limit_p = STILL_SIGMAS * std::f64::consts::SQRT_2 * sigma0.sigma_p;
+    let limit_r = STILL_SIGMAS * std::f64::consts::SQRT_2 * sigma0.sigma_r;
+    let moving: Vec<bool> = (0..n)
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(1), (i + 1).min(n - 1));
+            let dp = (reference[b] - reference[a]).norm();
+            let dr = match (samples[a].rot, samples[b].rot) {
+                (Some(ra), Some(rb)) => ra.angle_to(&rb),
+                _ => 0.0,
+            };
+            dp > limit_p || dr > limit_r
+        })
+        .collect();
+    for (s, m) in samples.iter_mut().zip(moving) {
+        s.moving = m;
+    }
 }
 
 /// Why a candidate may not be chosen, if it may not.
@@ -549,26 +578,36 @@ fn state_information(m: &Model, noise: Noise) -> f64 {
 /// Per-sample inlier log density, given the squared errors and the observed state range.
 ///
 /// Rigid: the Gaussian of the residual. Prismatic and revolute: the state is marginalised
-/// over a uniform prior on the observed range `L`, which leaves the Gaussian across the path
-/// times `√(2π) / (L·|∂r/∂q|)`.
+/// over a prior of width `W`, which leaves the Gaussian across the path times
+/// `√(2π) / (W·|∂r/∂q|)`: for a moving sample, uniform over the observed range `L`; for a
+/// still one, the state of its neighbours, within the [`STILL_SIGMAS`] that make it still (a
+/// rest holds one state, not a fresh draw from the whole range per sample).
 struct Density {
     with_rot: bool,
     noise: Noise,
-    constant: f64,
+    /// `[still, moving]`.
+    constant: [f64; 2],
 }
 
 impl Density {
     fn new(m: &Model, noise: Noise, state_range: f64) -> Self {
         let ln2pi = (2.0 * PI).ln();
         let comps = if m.with_rot { 6.0 } else { 3.0 };
-        let mut constant = -0.5 * comps * ln2pi - 3.0 * noise.sigma_p.ln();
+        let mut gaussian = -0.5 * comps * ln2pi - 3.0 * noise.sigma_p.ln();
         if m.with_rot {
-            constant -= 3.0 * noise.sigma_r.ln();
+            gaussian -= 3.0 * noise.sigma_r.ln();
         }
-        if m.has_state() {
-            let path = (state_range * state_information(m, noise).sqrt()).max((2.0 * PI).sqrt());
-            constant += 0.5 * ln2pi - path.ln();
-        }
+        let constant = [false, true].map(|moving| {
+            if !m.has_state() {
+                return gaussian;
+            }
+            let width = if moving {
+                state_range * state_information(m, noise).sqrt()
+            } else {
+                STILL_SIGMAS * std::f64::consts::SQRT_2
+            };
+            gaussian + 0.5 * ln2pi - width.max((2.0 * PI).sqrt()).ln()
+        });
         Self {
             with_rot: m.with_rot,
             noise,
@@ -576,12 +615,12 @@ impl Density {
         }
     }
 
-    fn ln(&self, ep: f64, er: f64) -> f64 {
+    fn ln(&self, s: &Sample, ep: f64, er: f64) -> f64 {
         let mut chi2 = ep / self.noise.sigma_p.powi(2);
         if self.with_rot {
             chi2 += er / self.noise.sigma_r.powi(2);
         }
-        self.constant - 0.5 * chi2
+        self.constant[usize::from(s.moving)] - 0.5 * chi2
     }
 }
 
@@ -735,7 +774,11 @@ fn score(m: &Model, ctx: &Context<'_>, subsample: &[usize], scratch: &mut Vec<f6
     }
     let range = percentile_range(scratch);
     let density = Density::new(m, noise, range);
-    let ln_in: Vec<f64> = errors.iter().map(|&(ep, er)| density.ln(ep, er)).collect();
+    let ln_in: Vec<f64> = subsample
+        .iter()
+        .zip(&errors)
+        .map(|(&i, &(ep, er))| density.ln(&ctx.samples[i], ep, er))
+        .collect();
     let mut gamma = 0.5_f64;
     let max_gamma = ctx.options.max_outlier_fraction.max(1e-6);
     let mut total = 0.0;
@@ -902,7 +945,7 @@ fn fit_candidate(kind: JointKind, ctx: &Context<'_>, rng: &mut ChaCha8Rng) -> Op
     let log_likelihood = (0..n)
         .map(|i| {
             let (ep, er) = model.errors(&ctx.samples[i], states[i]);
-            mixture(density.ln(ep, er), ctx.ln_outlier, gamma).0
+            mixture(density.ln(&ctx.samples[i], ep, er), ctx.ln_outlier, gamma).0
         })
         .sum();
     Some(Fitted {
@@ -1197,7 +1240,7 @@ fn e_step(
             continue;
         }
         let (ep, er) = model.errors(&ctx.samples[i], states[i]);
-        let (_, w) = mixture(density.ln(ep, er), ctx.ln_outlier, gamma);
+        let (_, w) = mixture(density.ln(&ctx.samples[i], ep, er), ctx.ln_outlier, gamma);
         weights[i] = w;
         flags[i] = w > 0.5;
     }

@@ -9,10 +9,10 @@
 //! - `joints[]`: per movable link, the joint to its parent: `kind` (`revolute` | `prismatic`),
 //!   unit `axis` and `anchor_m` (the axis point nearest the link's markers) in `frame` at the
 //!   take's first frame, their 1σ (`axis_sigma_deg`, `anchor_sigma_mm`), `states[f]` (radians or
-//!   metres, zero at the first frame the joint is seen, positive in the first operation; `null`
-//!   where the link or its parent was unseen), `inlier[f]`, `observed_range` (what the
-//!   demonstration showed, not the mechanism's limits), fit QA figures and `operations` (onset
-//!   and end times of each time it was moved).
+//!   metres, zero at the joint's first inlier frame, or the mean over a rest there; positive in
+//!   the first operation; `null` where the link or its parent was unseen), `inlier[f]`,
+//!   `observed_range` (what the demonstration showed, not the mechanism's limits), fit QA
+//!   figures and `operations` (onset and end times of each time it was moved).
 //! - `order`: joint names by their first operation.
 //! - `qa`: warnings and per-link visibility.
 //! - `inputs`: every input file with its SHA-256; `software`: the program that wrote it.

@@ -27,8 +27,13 @@
 //! 2. **EM with Levenberg–Marquardt**: inlier posteriors, then noise scales and outlier
 //!    ratio, then the model and every inlier's state refined jointly (states eliminated by the
 //!    Schur complement). Noise scales never drop below the robust median-based scale.
-//! 3. **Choice** by BIC, `−2 ln L + k ln n`, with the per-sample state marginalised over the
-//!    observed range (so it is not counted in `k`), behind a **minimum-motion gate**: a track
+//! 3. **Choice** by BIC, `−2 ln L + k ln n`, with the per-sample state marginalised (so it is
+//!    not counted in `k`): over the observed range where the link moves, and around its
+//!    neighbours' state where the track is still (a rest holds one state; drawing it afresh
+//!    from the whole range for every still sample made a door open for a few seconds of a
+//!    long take cheaper as a still link with its motion as outliers). Still and moving
+//!    samples are told apart from the track alone, the same for every model. The choice is
+//!    made behind a **minimum-motion gate**: a track
 //!    that moves less than [`FitOptions::min_travel_m`] and turns less than
 //!    [`FitOptions::min_rotation_rad`] is rigid; a prismatic joint needs that travel, a
 //!    revolute one that rotation (or [`FitOptions::min_rotation_position_only_rad`] of bend

@@ -42,6 +42,8 @@ impl std::fmt::Display for JointKind {
 pub(crate) struct Sample {
     pub pos: Vector3<f64>,
     pub rot: Option<UnitQuaternion<f64>>,
+    /// The link moves at this sample (from the track alone, the same for every model).
+    pub moving: bool,
 }
 
 /// A joint model: the child pose as a function of the state `q`.
@@ -299,6 +301,7 @@ mod tests {
             let s = Sample {
                 pos,
                 rot: Some(rot),
+                moving: false,
             };
             assert!((m.project(&s, 1e-3, 1e-2) - q).abs() < 1e-9, "{q}");
             let mut r = [0.0; 6];

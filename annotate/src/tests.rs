@@ -561,3 +561,52 @@ fn uncertainty_stays_honest_when_a_biased_marker_takes_over_midway() {
         "anchor σ not honest: {within:?}"
     );
 }
+
+/// A door still for most of the take, opened once, briefly, its moving samples forty times
+/// noisier than its still ones (motion blur, the cameras' time offset; the virtual lab's
+/// fridge-0013 door: 0.05 mm still, about 1 mm and spikes of centimetres moving). With a
+/// fresh state drawn from the whole range for every still sample too, the still link with the
+/// motion as outliers won (fails so before the still samples' prior).
+#[test]
+fn a_door_opened_briefly_is_revolute_not_a_still_link_with_its_motion_as_outliers() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let axis = Unit::new_normalize(Vector3::new(0.02, 1.0, -0.01));
+    let anchor = Vector3::new(0.3, -0.4, 1.9);
+    let p0 = anchor + Vector3::new(-0.35, 0.1, 0.05);
+    let n = 250;
+    let mut poses = Vec::new();
+    for i in 0..n {
+        // Still for 85 samples, opened to 90° over 45, still open for 10, closed over 45,
+        // still for the rest.
+        let (f, moving) = match i {
+            0..85 => (0.0, false),
+            85..130 => (smoothstep((i - 85) as f64 / 45.0), true),
+            130..140 => (1.0, false),
+            140..185 => (1.0 - smoothstep((i - 140) as f64 / 45.0), true),
+            _ => (0.0, false),
+        };
+        let rot = UnitQuaternion::from_axis_angle(&axis, f * PI / 2.0);
+        let (sigma_p, sigma_r) = if moving {
+            (0.002, 1.0_f64.to_radians())
+        } else {
+            (0.00005, 0.03_f64.to_radians())
+        };
+        let dp = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_p;
+        let dr = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_r;
+        poses.push(Transform::<ParentLink, ChildLink>::from_parts(
+            anchor + rot * (p0 - anchor) + dp,
+            UnitQuaternion::from_scaled_axis(dr) * rot,
+        ));
+    }
+    let fit = fit_joint(
+        &PoseTrack::from_poses(&poses).unwrap(),
+        &FitOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(fit.kind, JointKind::Revolute, "{:#?}", fit.candidates);
+    let found = fit.axis.unwrap().direction.into_inner();
+    let axis_deg = pokenet_geom::safe_acos(found.dot(&axis).abs()).to_degrees();
+    assert!(axis_deg < 0.5, "axis {axis_deg:.3}°");
+    let span = fit.observed_range[1] - fit.observed_range[0];
+    assert!((span.to_degrees() - 90.0).abs() < 2.0, "range {span}");
+}
