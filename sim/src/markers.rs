@@ -25,6 +25,12 @@ pub struct MarkerConfig {
     pub side_m: f64,
     /// Smallest side staff would print, metres.
     pub min_side_m: f64,
+    /// Staff print larger markers for an object the cameras watch from afar: the side that
+    /// spans this many pixels in the farther camera at the object's centre, where that is
+    /// more than `side_m` (up to `max_side_m`). 0: always `side_m`.
+    pub target_side_px: f64,
+    /// Largest side staff would print, metres.
+    pub max_side_m: f64,
     /// Markers on the base link.
     pub per_base: usize,
     /// Markers on every movable link.
@@ -39,6 +45,8 @@ impl Default for MarkerConfig {
             dictionary: "DICT_4X4_50".into(),
             side_m: 0.05,
             min_side_m: 0.025,
+            target_side_px: 40.0,
+            max_side_m: 0.15,
             per_base: 4,
             per_link: 3,
             max_tilt_deg: 8.0,
@@ -133,6 +141,7 @@ pub fn place_markers(
     } else {
         1.0
     };
+    let side_m = preferred_side(object, config, cameras);
     let mut placements: Vec<MarkerPlacement> = Vec::new();
     for link_index in 0..object.links.len() {
         let wanted = if link_index == 0 {
@@ -146,6 +155,7 @@ pub fn place_markers(
         let candidates = candidate_spots(
             &object.links[link_index].sticker_faces,
             config,
+            side_m,
             sticker_scale,
             rng,
         );
@@ -165,7 +175,7 @@ pub fn place_markers(
                         views
                             .iter()
                             .filter(|v| {
-                                p.sees(&world_from_marker, &v.eye())
+                                p.sees(&world_from_marker, c.side_m, &v.eye())
                                     && v.frames(&world_from_marker, c.side_m)
                             })
                             .count()
@@ -200,6 +210,27 @@ pub fn place_markers(
     }
     object.markers = placements;
     Ok(())
+}
+
+/// The marker side staff print for `object`: [`MarkerConfig::side_m`], or larger where the
+/// farther of `cameras` would see it under [`MarkerConfig::target_side_px`] at the object's
+/// centre (the middle of its size box, which stands on the base frame's origin), up to
+/// [`MarkerConfig::max_side_m`]. Without cameras (the fan of [`placement_views`], 1.5 m
+/// away): `side_m`.
+fn preferred_side(
+    object: &ArticulatedObject,
+    config: &MarkerConfig,
+    cameras: &[PlacementCamera],
+) -> f64 {
+    let centre = object.world_from_base * nalgebra::Point3::new(0.0, 0.0, object.size_m[2] / 2.0);
+    let needed = cameras
+        .iter()
+        .map(|c| {
+            let distance_m = (c.world_from_camera.inverse() * centre).z.max(0.0);
+            config.target_side_px * distance_m / c.intrinsics.fx.min(c.intrinsics.fy)
+        })
+        .fold(0.0, f64::max);
+    config.side_m.max(needed.min(config.max_side_m))
 }
 
 /// Largest angle between a marker's normal and the line to a camera at which staff count the
@@ -292,6 +323,7 @@ fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<Vec<f64>> {
 fn candidate_spots(
     faces: &[StickerFace],
     config: &MarkerConfig,
+    side_m: f64,
     sticker_scale: f64,
     rng: &mut ChaCha8Rng,
 ) -> Vec<Spot> {
@@ -320,7 +352,7 @@ fn candidate_spots(
         // A square rotated by `tilt` needs this much more room.
         let grow = tilt.cos().abs() + tilt.sin().abs();
         let fit = 2.0 * face.half_right.min(face.half_up) / (sticker_scale * grow);
-        let side = config.side_m.min(fit * 0.98);
+        let side = side_m.min(fit * 0.98);
         if side < config.min_side_m {
             continue;
         }
@@ -453,21 +485,31 @@ impl PosedObject {
         }
     }
 
-    /// Whether a marker at `world_from_marker` faces `eye` within [`MAX_VIEW_ANGLE_DEG`] with
-    /// nothing of the object on the line between them.
-    fn sees(&self, world_from_marker: &Isometry3<f64>, eye: &nalgebra::Point3<f64>) -> bool {
+    /// Whether a marker of `side_m` at `world_from_marker` faces `eye` within
+    /// [`MAX_VIEW_ANGLE_DEG`] with nothing of the object on the lines from its centre and its
+    /// four corners to `eye` (a handle beside it may hide a corner from an oblique view).
+    fn sees(
+        &self,
+        world_from_marker: &Isometry3<f64>,
+        side_m: f64,
+        eye: &nalgebra::Point3<f64>,
+    ) -> bool {
         let normal = world_from_marker.rotation * Vector3::z();
-        let from = world_from_marker.translation.vector + normal * 0.002;
-        let to_eye = eye.coords - from;
-        let distance = to_eye.norm();
-        if normal.dot(&to_eye) < distance * MAX_VIEW_ANGLE_DEG.to_radians().cos() {
+        let centre = world_from_marker.translation.vector + normal * 0.002;
+        let to_eye = eye.coords - centre;
+        if normal.dot(&to_eye) < to_eye.norm() * MAX_VIEW_ANGLE_DEG.to_radians().cos() {
             return false;
         }
-        !self.meshes.iter().any(|(bounds, triangles)| {
-            segment_meets_box(&from, &to_eye, bounds)
-                && triangles
-                    .iter()
-                    .any(|t| segment_meets_triangle(&from, &to_eye, t))
+        let corners = marker_corners(side_m)
+            .map(|c| (world_from_marker * nalgebra::Point3::from(c)).coords + normal * 0.002);
+        std::iter::once(centre).chain(corners).all(|from| {
+            let to_eye = eye.coords - from;
+            !self.meshes.iter().any(|(bounds, triangles)| {
+                segment_meets_box(&from, &to_eye, bounds)
+                    && triangles
+                        .iter()
+                        .any(|t| segment_meets_triangle(&from, &to_eye, t))
+            })
         })
     }
 }
@@ -558,9 +600,9 @@ pub fn link_coverage(object: &ArticulatedObject, cameras: &[PlacementCamera]) ->
                         .filter(|m| m.link == link)
                         .filter(|m| {
                             let pose = posed.world_from_link[link] * m.link_from_marker;
-                            views
-                                .iter()
-                                .any(|v| posed.sees(&pose, &v.eye()) && v.frames(&pose, m.side_m))
+                            views.iter().any(|v| {
+                                posed.sees(&pose, m.side_m, &v.eye()) && v.frames(&pose, m.side_m)
+                            })
                         })
                         .map(|m| m.id)
                         .collect()
@@ -654,5 +696,56 @@ mod tests {
             }
         }
         assert!(short.is_empty(), "links out of view too often: {short:?}");
+    }
+
+    /// A 920 px lens: a 5 cm marker spans 40 px at 1.15 m, so staff print larger ones for an
+    /// object watched from further away, up to the largest print.
+    #[test]
+    fn markers_grow_for_an_object_watched_from_afar_up_to_the_largest_print() {
+        let config = MarkerConfig::default();
+        let object =
+            crate::take::build_object(Category::Fridge, 13, &MarkerConfig::default()).unwrap();
+        let centre =
+            object.world_from_base * nalgebra::Point3::new(0.0, 0.0, object.size_m[2] / 2.0);
+        let intrinsics = CameraIntrinsics::new(
+            1280,
+            720,
+            920.0,
+            920.0,
+            640.0,
+            360.0,
+            pokenet_geom::BrownConrady::default(),
+        )
+        .unwrap();
+        let camera_at = |distance_m: f64| PlacementCamera {
+            world_from_camera: crate::look_at(
+                &(centre + Vector3::new(0.3, -distance_m, 0.2).normalize() * distance_m),
+                &centre,
+                0.0,
+            ),
+            intrinsics,
+        };
+        let side = |distances: &[f64]| {
+            let cameras: Vec<PlacementCamera> = distances.iter().map(|&d| camera_at(d)).collect();
+            preferred_side(&object, &config, &cameras)
+        };
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert!(
+            near(side(&[]), 0.05),
+            "no cameras: the fan of views 1.5 m away"
+        );
+        assert!(near(side(&[0.8, 1.0]), 0.05), "near: the preferred side");
+        // The farther camera decides: 40 px at 2.6 m.
+        let far = side(&[1.0, 2.6]);
+        assert!(near(far, 40.0 * 2.6 / 920.0), "{far}");
+        assert!(near(side(&[10.0]), 0.15), "capped at the largest print");
+        let fixed = MarkerConfig {
+            target_side_px: 0.0,
+            ..MarkerConfig::default()
+        };
+        assert!(near(
+            preferred_side(&object, &fixed, &[camera_at(2.6)]),
+            0.05
+        ));
     }
 }

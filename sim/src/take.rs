@@ -257,12 +257,19 @@ impl SimConfig {
         self.rig.validate()?;
         self.depth_sensor.validate()?;
         let m = &self.markers;
-        if !(m.side_m > 0.005 && m.side_m < 0.5 && m.min_side_m > 0.0 && m.min_side_m <= m.side_m) {
+        if !(m.side_m > 0.005
+            && m.side_m < 0.5
+            && m.min_side_m > 0.0
+            && m.min_side_m <= m.side_m
+            && m.side_m <= m.max_side_m
+            && m.max_side_m < 0.5
+            && m.target_side_px >= 0.0)
+        {
             return bad(
                 "markers.side_m",
                 format!(
-                    "{} m (min {} m) is not a printable marker size",
-                    m.side_m, m.min_side_m
+                    "{} m (min {} m, max {} m, target {} px) is not a printable marker size",
+                    m.side_m, m.min_side_m, m.max_side_m, m.target_side_px
                 ),
             );
         }

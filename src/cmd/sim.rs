@@ -138,7 +138,8 @@ pub struct Args {
     /// ArUco dictionary of object markers and ChArUco boards (OpenCV name).
     #[arg(long)]
     pub dictionary: Option<String>,
-    /// Side of object markers in metres.
+    /// Side of object markers in metres, on every object (default: 5 cm, larger on an object
+    /// the cameras watch from afar: 40 px in the farther camera, up to 15 cm).
     #[arg(long, allow_negative_numbers = true)]
     pub marker_size: Option<f64>,
     /// Chance that a stream drops a frame.
@@ -262,6 +263,8 @@ impl Args {
         if let Some(v) = self.marker_size {
             config.markers.side_m = v;
             config.markers.min_side_m = config.markers.min_side_m.min(v);
+            config.markers.max_side_m = config.markers.max_side_m.max(v);
+            config.markers.target_side_px = 0.0;
         }
         if let Some(v) = self.poses {
             config.board_motion.poses = v;
