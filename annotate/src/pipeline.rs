@@ -147,7 +147,10 @@ pub(crate) fn static_pose(
             sum += p.rotation().to_rotation_matrix().into_inner();
         }
     }
-    let r = nalgebra::Rotation3::from_matrix(&sum);
+    // From the pose nearest the median as the guess, and a bounded number of iterations:
+    // nalgebra's unbounded `from_matrix` from the identity never returned on fridge-0035's
+    // base (flipped single-marker poses among its views).
+    let r = nalgebra::Rotation3::from_matrix_eps(&sum, 1e-12, 100, start.to_rotation_matrix());
     Some(Transform::from_parts(
         t,
         nalgebra::UnitQuaternion::from_rotation_matrix(&r),
@@ -517,7 +520,13 @@ pub fn annotate_take(
 
 #[cfg(test)]
 mod tests {
-    use super::longest_gap;
+    use std::f64::consts::PI;
+
+    use nalgebra::Vector3;
+    use pokenet_geom::Transform;
+    use pokenet_geom::frame::{Camera, Link};
+
+    use super::{longest_gap, static_pose};
 
     #[test]
     fn longest_gap_is_the_longest_run_hidden_between_two_sightings() {
@@ -529,5 +538,26 @@ mod tests {
         assert_eq!(longest_gap(&seen("...xxx...")), None);
         assert_eq!(longest_gap(&seen("")), None);
         assert_eq!(longest_gap(&seen("x.x")), Some((0, 2)));
+    }
+
+    #[test]
+    fn a_base_turned_half_a_turn_averages_to_that_turn() {
+        // A base turned half a turn about the camera's x axis (its z up, the camera's y
+        // down), as the virtual lab's bases mostly are, its position seen with a little noise:
+        // the average must be that turn. (The projection's guess is the pose nearest the
+        // median; this does not reproduce fridge-0035's endless `from_matrix`.)
+        let half_turn = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI);
+        let poses: Vec<Option<Transform<Camera, Link>>> = (0..20)
+            .map(|i| {
+                let wobble = f64::from(i % 5 - 2) * 1e-4;
+                Some(Transform::from_parts(
+                    Vector3::new(0.3 + wobble, -0.4, 2.6 - wobble),
+                    half_turn,
+                ))
+            })
+            .collect();
+        let mean = static_pose(&poses).unwrap();
+        let angle = mean.rotation().angle_to(&half_turn);
+        assert!(angle < 1e-3, "{angle} rad from the half turn");
     }
 }
