@@ -948,6 +948,26 @@ mod tests {
 
     /// Share of kept points on `object` (or on what `also` accepts) and share of the object's
     /// points kept.
+    /// The window scenes' opening is 1.0 × 0.9 m, and the crop keeps the window with 95 %
+    /// precision and recall.
+    fn assert_the_openings_size_and_crop(
+        region: &CropRegion,
+        points: &[[f32; 3]],
+        what: &[u8],
+        options: &CropOptions,
+    ) {
+        let wall = &region.walls_around[0];
+        assert!(
+            (wall.half_m[0] - 0.5).abs() < 0.025 && (wall.half_m[1] - 0.45).abs() < 0.025,
+            "half sizes {:?}",
+            wall.half_m
+        );
+        let (kept, _) = region.crop(points, options);
+        let (precision, recall) = scores(&kept, what, 1, 1);
+        assert!(precision >= 0.95, "precision {precision:.3}");
+        assert!(recall >= 0.95, "recall {recall:.3}");
+    }
+
     fn scores(kept: &[usize], what: &[u8], object: u8, also: u8) -> (f64, f64) {
         let on = kept
             .iter()
@@ -1005,15 +1025,7 @@ mod tests {
             (c[0] - 0.1).abs() < 0.02 && (c[1] + 0.1).abs() < 0.02,
             "centre {c:?}"
         );
-        assert!(
-            (wall.half_m[0] - 0.5).abs() < 0.025 && (wall.half_m[1] - 0.45).abs() < 0.025,
-            "half sizes {:?}",
-            wall.half_m
-        );
-        let (kept, _) = region.crop(&points, &options);
-        let (precision, recall) = scores(&kept, &what, 1, 1);
-        assert!(precision >= 0.95, "precision {precision:.3}");
-        assert!(recall >= 0.95, "recall {recall:.3}");
+        assert_the_openings_size_and_crop(&region, &points, &what, &options);
     }
 
     /// A closed laptop (0.36 × 0.25 m, 2.5 cm thick, thinner than the table's noise band of
@@ -1497,14 +1509,6 @@ mod tests {
             centre.x.abs() < 0.02 && (centre.y + 0.1).abs() < 0.02,
             "centre {centre:?} in the scene"
         );
-        assert!(
-            (wall.half_m[0] - 0.5).abs() < 0.025 && (wall.half_m[1] - 0.45).abs() < 0.025,
-            "half sizes {:?}",
-            wall.half_m
-        );
-        let (kept, _) = region.crop(&points, &options);
-        let (precision, recall) = scores(&kept, &what, 1, 1);
-        assert!(precision >= 0.95, "precision {precision:.3}");
-        assert!(recall >= 0.95, "recall {recall:.3}");
+        assert_the_openings_size_and_crop(&region, &points, &what, &options);
     }
 }
