@@ -1572,7 +1572,7 @@ fn toilet(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
     let seat = b.add_link("seat");
     let seat_z0 = hb;
     let seat_z1 = hb + seat_t;
-    for r in [
+    let side_rings = [
         Aabb::new(
             -ws / 2.0,
             -ws / 2.0 + ring,
@@ -1589,6 +1589,10 @@ fn toilet(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
             seat_z0,
             seat_z1,
         ),
+    ];
+    for r in [
+        side_rings[0],
+        side_rings[1],
         Aabb::new(
             -ws / 2.0 + ring,
             ws / 2.0 - ring,
@@ -1618,6 +1622,12 @@ fn toilet(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject {
     );
     b.face(seat, front_ring.top_face(1.0));
     b.face(seat, front_ring.bottom_face(1.0));
+    // The hand lifts the seat at its front: staff may stick markers on the sides of the ring,
+    // on top (seen while it is down) and beneath (what faces the room once it is up).
+    for r in side_rings {
+        b.face(seat, r.top_face(1.0));
+        b.face(seat, r.bottom_face(1.0));
+    }
     let lid = b.add_link("lid");
     let lid_t = 0.02;
     let lid_box = Aabb::new(

@@ -14,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::SimError;
 use crate::mesh::{Material, Mesh, Texture};
 use crate::object::{ArticulatedObject, MarkerPlacement, StickerFace};
+use crate::scene::HandModel;
 
 /// How markers are stuck on objects.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -117,19 +118,21 @@ pub const MIN_SIDE_PX: f64 = 18.0;
 /// where the faces allow it, so that neighbouring markers are seen together and can be chained
 /// into one constellation. Here that is a greedy choice among random candidate spots on the
 /// link's sticker faces, each scored by the states of the object it is seen in by `cameras`
-/// (facing the camera within [`MAX_VIEW_ANGLE_DEG`], nothing of the object in between, whole in
-/// the image and at least [`MIN_SIDE_PX`] across); with no cameras, by a fan of
-/// [`placement_views`].
+/// (facing the camera within [`MAX_VIEW_ANGLE_DEG`], nothing of the object or of `hand` in
+/// between, whole in the image and at least [`MIN_SIDE_PX`] across); with no cameras, by a fan
+/// of [`placement_views`]. Staff move the parts themselves while they check: with a `hand`, it
+/// holds the handle of the joint being swept, so a marker under the grasp or behind the
+/// forearm does not count as seen, and smaller markers beside the hand may win over one large
+/// marker it covers.
 pub fn place_markers(
     object: &mut ArticulatedObject,
     config: &MarkerConfig,
     dictionary: &ArucoDictionary,
     cameras: &[PlacementCamera],
+    hand: Option<&HandModel>,
     rng: &mut ChaCha8Rng,
 ) -> Result<(), SimError> {
-    let cells = f64::from(dictionary.cells());
-    // The sticker is the marker plus one cell of white on every side.
-    let sticker_scale = (cells + 2.0) / cells;
+    let sticker_scale = sticker_scale(dictionary);
     let views: Vec<View<'_>> = if cameras.is_empty() {
         placement_views(object).into_iter().map(View::Eye).collect()
     } else {
@@ -162,8 +165,10 @@ pub fn place_markers(
         if candidates.is_empty() {
             continue;
         }
-        let states = placement_states(object, link_index);
-        let posed: Vec<PosedObject> = states.iter().map(|q| PosedObject::new(object, q)).collect();
+        let posed: Vec<PosedObject> = placement_states(object, link_index)
+            .iter()
+            .map(|(q, held)| PosedObject::new(object, q, hand.zip(*held)))
+            .collect();
         // seen[c][k]: how many views see candidate c in state k.
         let seen: Vec<Vec<usize>> = candidates
             .iter()
@@ -175,8 +180,12 @@ pub fn place_markers(
                         views
                             .iter()
                             .filter(|v| {
-                                p.sees(&world_from_marker, c.side_m, &v.eye())
-                                    && v.frames(&world_from_marker, c.side_m)
+                                p.sees(
+                                    &world_from_marker,
+                                    c.side_m,
+                                    c.side_m * sticker_scale,
+                                    &v.eye(),
+                                ) && v.frames(&world_from_marker, c.side_m)
                             })
                             .count()
                     })
@@ -212,6 +221,12 @@ pub fn place_markers(
     Ok(())
 }
 
+/// A sticker's side over its marker's: the marker plus one cell of white on every side.
+fn sticker_scale(dictionary: &ArucoDictionary) -> f64 {
+    let cells = f64::from(dictionary.cells());
+    (cells + 2.0) / cells
+}
+
 /// The marker side staff print for `object`: [`MarkerConfig::side_m`], or larger where the
 /// farther of `cameras` would see it under [`MarkerConfig::target_side_px`] at the object's
 /// centre (the middle of its size box, which stands on the base frame's origin), up to
@@ -238,7 +253,10 @@ fn preferred_side(
 pub const MAX_VIEW_ANGLE_DEG: f64 = 65.0;
 
 /// Candidate spots drawn per link.
-const CANDIDATES_PER_LINK: usize = 48;
+const CANDIDATES_PER_LINK: usize = 72;
+
+/// The smaller print staff keep beside the preferred one, as a share of its side.
+const SMALL_PRINT: f64 = 0.6;
 
 /// Joint states sampled over a movable link's range when scoring spots.
 const STATES_PER_JOINT: usize = 13;
@@ -281,32 +299,42 @@ pub fn placement_views(object: &ArticulatedObject) -> Vec<nalgebra::Point3<f64>>
     views
 }
 
-/// The object states a link's spots are scored in: for a movable link, its joint swept over its
-/// range with the joints above it open (a rack on a door moves with the door open) and the
-/// others closed; for the base, all closed and each joint open alone (an open door hides what
-/// is behind it).
-fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<Vec<f64>> {
+/// The object states a link's spots are scored in, each with the joint whose handle the
+/// demonstrator holds: for a movable link, its joint swept over its range with the joints above
+/// it open (a rack on a door moves with the door open) and the joints it requires open (a seat
+/// lifts with the lid up), the others closed, the hand on its handle; for the base, all closed
+/// with the hand away and each joint open alone with the hand on it (an open door hides what is
+/// behind it).
+fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<(Vec<f64>, Option<usize>)> {
     let closed = vec![0.0; object.joints.len()];
     if link == 0 {
-        let mut states = vec![closed.clone()];
+        let mut states = vec![(closed.clone(), None)];
         for (j, joint) in object.joints.iter().enumerate() {
             let mut q = closed.clone();
             q[j] = joint.upper;
-            states.push(q);
+            states.push((q, Some(j)));
         }
         return states;
     }
     let Some(own) = object.joints.iter().position(|j| j.child == link) else {
-        return vec![closed];
+        return vec![(closed, None)];
     };
     let mut base = closed;
+    let open = |q: &mut [f64], joint: usize| q[joint] = object.joints[joint].upper;
     let mut parent = object.joints[own].parent;
     while parent != 0 {
         let Some(j) = object.joints.iter().position(|j| j.child == parent) else {
             break;
         };
-        base[j] = object.joints[j].upper;
+        open(&mut base, j);
         parent = object.joints[j].parent;
+    }
+    // Requirements chain (at most once round every joint, should a description loop).
+    let mut required = object.joints[own].requires;
+    for _ in 0..object.joints.len() {
+        let Some(r) = required else { break };
+        open(&mut base, r.joint);
+        required = object.joints[r.joint].requires;
     }
     let joint = &object.joints[own];
     (0..STATES_PER_JOINT)
@@ -314,7 +342,7 @@ fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<Vec<f64>> {
             let mut q = base.clone();
             q[own] = joint.lower
                 + (joint.upper - joint.lower) * k as f64 / (STATES_PER_JOINT - 1) as f64;
-            q
+            (q, Some(own))
         })
         .collect()
 }
@@ -332,6 +360,12 @@ fn candidate_spots(
     let mut attempts = 0;
     while spots.len() < CANDIDATES_PER_LINK && attempts < 8 * CANDIDATES_PER_LINK {
         attempts += 1;
+        // Every third spot takes a smaller print, for a face a hand or a handle partly covers.
+        let print_m = if spots.len() % 3 == 2 {
+            side_m * SMALL_PRINT
+        } else {
+            side_m
+        };
         let weights: Vec<f64> = faces
             .iter()
             .zip(&per_face)
@@ -352,7 +386,7 @@ fn candidate_spots(
         // A square rotated by `tilt` needs this much more room.
         let grow = tilt.cos().abs() + tilt.sin().abs();
         let fit = 2.0 * face.half_right.min(face.half_up) / (sticker_scale * grow);
-        let side = side_m.min(fit * 0.98);
+        let side = print_m.min(fit * 0.98);
         if side < config.min_side_m {
             continue;
         }
@@ -391,12 +425,15 @@ fn candidate_spots(
 
 /// Greedy choice of up to `wanted` non-overlapping spots: each pick adds the most cover, where
 /// a state's cover is the sum over the chosen spots of the views seeing them (capped at
-/// `full_cover` views each), counted up to [`COVER_TARGET`] markers. Staff stick all the
-/// markers a link gets even where the cameras see no better spot (the annotator then reports
-/// the ones never seen).
+/// `full_cover` views each), counted up to [`COVER_TARGET`] markers; a marker counts by its
+/// side relative to the largest candidate's (a larger marker's pose is the sharper). Staff
+/// stick all the markers a link gets even where the cameras see no better spot (the annotator
+/// then reports the ones never seen).
 fn choose_spots(spots: &[Spot], seen: &[Vec<usize>], wanted: usize, full_cover: f64) -> Vec<usize> {
     let states = seen.first().map_or(0, Vec::len);
-    let weight = |c: usize, k: usize| (seen[c][k] as f64 / full_cover).min(1.0);
+    let largest = spots.iter().map(|s| s.side_m).fold(0.0, f64::max);
+    let weight =
+        |c: usize, k: usize| (seen[c][k] as f64 / full_cover).min(1.0) * spots[c].side_m / largest;
     let mut cover = vec![0.0f64; states];
     let mut chain = vec![0.0f64; states];
     let mut chosen: Vec<usize> = Vec::new();
@@ -455,29 +492,42 @@ struct PosedObject {
 }
 
 impl PosedObject {
-    fn new(object: &ArticulatedObject, q: &[f64]) -> Self {
+    /// The object at `q`, with the hand (when given) holding the handle of the given joint.
+    fn new(object: &ArticulatedObject, q: &[f64], hand: Option<(&HandModel, usize)>) -> Self {
         let world_from_link = object.link_poses(q);
+        let world_from_hand = hand.map(|(hand, joint)| {
+            let j = &object.joints[joint];
+            let pose = world_from_link[j.child];
+            hand.grasp_pose(&(pose * j.handle), &(pose * j.handle_normal))
+        });
+        let object_meshes = object
+            .links
+            .iter()
+            .zip(&world_from_link)
+            .flat_map(|(link, pose)| link.meshes.iter().map(move |m| (m, *pose)));
+        let hand_meshes = hand
+            .zip(world_from_hand)
+            .into_iter()
+            .flat_map(|((hand, _), pose)| hand.meshes.iter().map(move |m| (m, pose)));
         let mut meshes = Vec::new();
-        for (link, pose) in object.links.iter().zip(&world_from_link) {
-            for mesh in &link.meshes {
-                let points: Vec<Vector3<f64>> = mesh
-                    .positions
-                    .iter()
-                    .map(|p| (pose * p.cast::<f64>()).coords)
-                    .collect();
-                let Some(first) = points.first() else {
-                    continue;
-                };
-                let (lo, hi) = points
-                    .iter()
-                    .fold((*first, *first), |(lo, hi), p| (lo.inf(p), hi.sup(p)));
-                let triangles = mesh
-                    .triangles
-                    .iter()
-                    .map(|t| t.map(|i| points[i as usize]))
-                    .collect();
-                meshes.push(([lo, hi], triangles));
-            }
+        for (mesh, pose) in object_meshes.chain(hand_meshes) {
+            let points: Vec<Vector3<f64>> = mesh
+                .positions
+                .iter()
+                .map(|p| (pose * p.cast::<f64>()).coords)
+                .collect();
+            let Some(first) = points.first() else {
+                continue;
+            };
+            let (lo, hi) = points
+                .iter()
+                .fold((*first, *first), |(lo, hi), p| (lo.inf(p), hi.sup(p)));
+            let triangles = mesh
+                .triangles
+                .iter()
+                .map(|t| t.map(|i| points[i as usize]))
+                .collect();
+            meshes.push(([lo, hi], triangles));
         }
         Self {
             world_from_link,
@@ -486,12 +536,16 @@ impl PosedObject {
     }
 
     /// Whether a marker of `side_m` at `world_from_marker` faces `eye` within
-    /// [`MAX_VIEW_ANGLE_DEG`] with nothing of the object on the lines from its centre and its
-    /// four corners to `eye` (a handle beside it may hide a corner from an oblique view).
+    /// [`MAX_VIEW_ANGLE_DEG`] with nothing of the object (or the hand) on the lines to `eye`
+    /// from its centre, its four corners and the white margin of its sticker around each corner
+    /// (`sticker_side_m` across): a handle beside it may hide a corner from an oblique view,
+    /// and a handle or fingers over the margin by a corner pull the detector's corner off (a
+    /// drawer handle seen over one corner's margin: 2.2 px).
     fn sees(
         &self,
         world_from_marker: &Isometry3<f64>,
         side_m: f64,
+        sticker_side_m: f64,
         eye: &nalgebra::Point3<f64>,
     ) -> bool {
         let normal = world_from_marker.rotation * Vector3::z();
@@ -500,17 +554,33 @@ impl PosedObject {
         if normal.dot(&to_eye) < to_eye.norm() * MAX_VIEW_ANGLE_DEG.to_radians().cos() {
             return false;
         }
-        let corners = marker_corners(side_m)
-            .map(|c| (world_from_marker * nalgebra::Point3::from(c)).coords + normal * 0.002);
-        std::iter::once(centre).chain(corners).all(|from| {
-            let to_eye = eye.coords - from;
-            !self.meshes.iter().any(|(bounds, triangles)| {
-                segment_meets_box(&from, &to_eye, bounds)
-                    && triangles
-                        .iter()
-                        .any(|t| segment_meets_triangle(&from, &to_eye, t))
+        let lifted = |c: Vector3<f64>| {
+            (world_from_marker * nalgebra::Point3::from(c)).coords + normal * 0.002
+        };
+        // Each corner and the white margin around it, where the detector refines the corner:
+        // half a margin and a whole one out along either edge and diagonally.
+        let margin = (sticker_side_m - side_m) / 2.0;
+        let around_corners = marker_corners(side_m).into_iter().flat_map(|c| {
+            let (out_x, out_y) = (c.x.signum(), c.y.signum());
+            [0.0, 0.5, 1.0].into_iter().flat_map(move |m| {
+                [(1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
+                    .into_iter()
+                    .filter(move |_| m > 0.0)
+                    .map(move |(a, b)| c + Vector3::new(a * out_x, b * out_y, 0.0) * (m * margin))
+                    .chain((m == 0.0).then_some(c))
             })
-        })
+        });
+        std::iter::once(centre)
+            .chain(around_corners.map(lifted))
+            .all(|from| {
+                let to_eye = eye.coords - from;
+                !self.meshes.iter().any(|(bounds, triangles)| {
+                    segment_meets_box(&from, &to_eye, bounds)
+                        && triangles
+                            .iter()
+                            .any(|t| segment_meets_triangle(&from, &to_eye, t))
+                })
+            })
     }
 }
 
@@ -578,9 +648,16 @@ pub struct LinkCoverage {
 }
 
 /// For each link (in link order, base first), how well `cameras` see its markers over its
-/// sampled placement states (the fan of [`placement_views`] when there are no cameras).
+/// sampled placement states (the fan of [`placement_views`] when there are no cameras), with
+/// `hand` on the handle of the joint being swept.
 #[must_use]
-pub fn link_coverage(object: &ArticulatedObject, cameras: &[PlacementCamera]) -> Vec<LinkCoverage> {
+pub fn link_coverage(
+    object: &ArticulatedObject,
+    dictionary: &ArucoDictionary,
+    cameras: &[PlacementCamera],
+    hand: Option<&HandModel>,
+) -> Vec<LinkCoverage> {
+    let sticker_scale = sticker_scale(dictionary);
     let views: Vec<View<'_>> = if cameras.is_empty() {
         placement_views(object).into_iter().map(View::Eye).collect()
     } else {
@@ -592,8 +669,8 @@ pub fn link_coverage(object: &ArticulatedObject, cameras: &[PlacementCamera]) ->
             // in_view[k]: the ids of the link's markers seen in state k.
             let in_view: Vec<Vec<u32>> = states
                 .iter()
-                .map(|q| {
-                    let posed = PosedObject::new(object, q);
+                .map(|(q, held)| {
+                    let posed = PosedObject::new(object, q, hand.zip(*held));
                     object
                         .markers
                         .iter()
@@ -601,7 +678,8 @@ pub fn link_coverage(object: &ArticulatedObject, cameras: &[PlacementCamera]) ->
                         .filter(|m| {
                             let pose = posed.world_from_link[link] * m.link_from_marker;
                             views.iter().any(|v| {
-                                posed.sees(&pose, m.side_m, &v.eye()) && v.frames(&pose, m.side_m)
+                                posed.sees(&pose, m.side_m, m.side_m * sticker_scale, &v.eye())
+                                    && v.frames(&pose, m.side_m)
                             })
                         })
                         .map(|m| m.id)
@@ -677,11 +755,16 @@ mod tests {
     #[test]
     fn every_movable_links_markers_stay_in_view_over_its_motion() {
         let mut short = Vec::new();
+        let dictionary = ArucoDictionary::from_name(&MarkerConfig::default().dictionary).unwrap();
         for category in Category::ALL {
             for seed in 0..4 {
                 let object =
                     crate::take::build_object(category, seed, &MarkerConfig::default()).unwrap();
-                for (link, c) in link_coverage(&object, &[]).into_iter().enumerate().skip(1) {
+                for (link, c) in link_coverage(&object, &dictionary, &[], None)
+                    .into_iter()
+                    .enumerate()
+                    .skip(1)
+                {
                     let (name, one, two) = (c.name, c.seen_one, c.seen_two);
                     let joint = object.joints.iter().find(|j| j.child == link).unwrap();
                     let always = match joint.kind {
@@ -696,6 +779,72 @@ mod tests {
             }
         }
         assert!(short.is_empty(), "links out of view too often: {short:?}");
+    }
+
+    /// Staff check their markers while they pull the part: a marker under the fingers on the
+    /// handle is not seen, though nothing of the object hides it.
+    #[test]
+    fn the_hand_that_pulls_a_drawer_hides_a_marker_under_its_fingers() {
+        use rand::SeedableRng;
+        let object =
+            crate::take::build_object(Category::WashingMachine, 28, &MarkerConfig::default())
+                .unwrap();
+        let joint = object
+            .joints
+            .iter()
+            .position(|j| j.name == "detergent_slide")
+            .unwrap();
+        let hand = HandModel::random(&object, &mut ChaCha8Rng::seed_from_u64(7));
+        let q = vec![0.0; object.joints.len()];
+        let j = &object.joints[joint];
+        let world_from_child = object.link_poses(&q)[j.child];
+        // A 2 cm marker on the drawer's front at the grasp point, facing the room (−y).
+        let facing_room = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[
+            Vector3::x(),
+            Vector3::z(),
+            -Vector3::y(),
+        ]));
+        let world_from_marker = world_from_child
+            * Isometry3::from_parts(
+                Translation3::from(j.handle.coords - Vector3::y() * STICKER_LIFT_M),
+                UnitQuaternion::from_rotation_matrix(&facing_room),
+            );
+        let eye = world_from_child * nalgebra::Point3::new(0.0, -1.5, 1.1);
+        let bare = PosedObject::new(&object, &q, None);
+        let held = PosedObject::new(&object, &q, Some((&hand, joint)));
+        assert!(
+            bare.sees(&world_from_marker, 0.02, 0.027, &eye),
+            "nothing of the object hides it"
+        );
+        assert!(
+            !held.sees(&world_from_marker, 0.02, 0.027, &eye),
+            "the fingers hide it"
+        );
+    }
+
+    /// A toilet seat lifts only with the lid up: its spots are scored with the lid held open,
+    /// the hand on the seat.
+    #[test]
+    fn a_seat_is_checked_with_the_lid_it_needs_held_open() {
+        let object =
+            crate::take::build_object(Category::Toilet, 3, &MarkerConfig::default()).unwrap();
+        let seat = object.links.iter().position(|l| l.name == "seat").unwrap();
+        let seat_joint = object.joints.iter().position(|j| j.child == seat).unwrap();
+        let lid_joint = object
+            .joints
+            .iter()
+            .position(|j| j.name == "lid_hinge")
+            .unwrap();
+        let states = placement_states(&object, seat);
+        assert_eq!(states.len(), STATES_PER_JOINT);
+        for (q, held) in &states {
+            assert!((q[lid_joint] - object.joints[lid_joint].upper).abs() < 1e-12);
+            assert_eq!(*held, Some(seat_joint));
+        }
+        // The base's states: all closed with the hand away, then each joint open alone.
+        let base = placement_states(&object, 0);
+        assert_eq!(base[0].1, None);
+        assert_eq!(base.len(), object.joints.len() + 1);
     }
 
     /// A 920 px lens: a 5 cm marker spans 40 px at 1.15 m, so staff print larger ones for an

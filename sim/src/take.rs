@@ -370,7 +370,7 @@ pub fn build_object(
     markers: &MarkerConfig,
 ) -> Result<ArticulatedObject, SimError> {
     let (mut object, mut rng) = object_geometry(category, object_seed);
-    stick_markers(&mut object, markers, &[], &mut rng)?;
+    stick_markers(&mut object, markers, &[], None, &mut rng)?;
     Ok(object)
 }
 
@@ -387,16 +387,17 @@ fn object_geometry(category: Category, object_seed: u64) -> (ArticulatedObject, 
     (object, rng)
 }
 
-/// Sticks the markers (for `cameras`, or the fan of views when there are none) and checks the
-/// object.
+/// Sticks the markers (for `cameras`, or the fan of views when there are none; with `hand` on
+/// the part being moved) and checks the object.
 fn stick_markers(
     object: &mut ArticulatedObject,
     markers: &MarkerConfig,
     cameras: &[PlacementCamera],
+    hand: Option<&HandModel>,
     rng: &mut ChaCha8Rng,
 ) -> Result<(), SimError> {
     let dictionary = ArucoDictionary::from_name(&markers.dictionary)?;
-    place_markers(object, markers, &dictionary, cameras, rng)?;
+    place_markers(object, markers, &dictionary, cameras, hand, rng)?;
     object
         .validate()
         .map_err(|e| SimError::InvalidConfig(format!("{}: {e}", object.category)))
@@ -633,6 +634,11 @@ fn scene_of(
 ) -> Result<(SceneModel, MotionScript, SimRig), SimError> {
     let (bare, object_rng) = object_geometry(category, config.object_seed());
     let mut rig_rng = ChaCha8Rng::seed_from_u64(config.rig_seed_or_default() ^ 0x0072_6967);
+    // The room and the demonstrator come first: staff stick the markers while they move the
+    // parts themselves.
+    let environment = Environment::around(&bare, rng);
+    let hand = config.hand.then(|| HandModel::random(&bare, rng));
+    let dictionary = ArucoDictionary::from_name(&config.markers.dictionary)?;
     // A shared rig stays where it was calibrated; a rig of the object's own is set up the way
     // staff do it: they try a few camera placements, stick the markers for each and keep the
     // one that sees the parts best over their motion.
@@ -650,10 +656,11 @@ fn scene_of(
             &mut object,
             &config.markers,
             &cameras,
+            hand.as_ref(),
             &mut object_rng.clone(),
         )?;
         let score = if tries > 1 {
-            crate::markers::link_coverage(&object, &cameras)
+            crate::markers::link_coverage(&object, &dictionary, &cameras, hand.as_ref())
                 .iter()
                 .map(|c| c.seen_one + 0.5 * c.seen_two + c.chained)
                 .sum()
@@ -667,10 +674,7 @@ fn scene_of(
     let Some((_, object, sim_rig)) = best else {
         return Err(SimError::InvalidConfig("no rig was placed".into()));
     };
-    let dictionary = ArucoDictionary::from_name(&config.markers.dictionary)?;
     let stickers = sticker_meshes(&object, &dictionary)?;
-    let environment = Environment::around(&object, rng);
-    let hand = config.hand.then(|| HandModel::random(&object, rng));
     let script = MotionScript::generate(&object, &config.motion, rng);
     Ok((
         SceneModel {
@@ -1234,10 +1238,16 @@ mod tests {
                 let (scene, _, sim_rig) = scene_of(&config, category, &mut rng).unwrap();
                 let cameras = placement_cameras(&sim_rig);
                 let object = &scene.object;
-                for (link, c) in crate::markers::link_coverage(object, &cameras)
-                    .into_iter()
-                    .enumerate()
-                    .skip(1)
+                let dictionary = ArucoDictionary::from_name(&config.markers.dictionary).unwrap();
+                for (link, c) in crate::markers::link_coverage(
+                    object,
+                    &dictionary,
+                    &cameras,
+                    scene.hand.as_ref(),
+                )
+                .into_iter()
+                .enumerate()
+                .skip(1)
                 {
                     let (name, one, two) = (c.name, c.seen_one, c.seen_two);
                     let joint = object.joints.iter().find(|j| j.child == link).unwrap();
