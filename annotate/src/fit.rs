@@ -237,11 +237,16 @@ pub fn fit_joint(track: &PoseTrack, options: &FitOptions) -> Result<JointFit, An
         fits.push(fit_candidate(kind, &ctx, &mut rng));
     }
 
-    // Minimum-motion gate.
+    // Minimum-motion gate: what the track shows for most of its samples, or what the moving
+    // models' inliers span (a door opened for a few seconds of a long take moves in under 15 %
+    // of it).
     let n = samples.len();
-    let travel = observed_travel(&ctx.reference).max(fits[1].as_ref().map_or(0.0, state_range));
+    let revolute = fits[2].as_ref();
+    let travel = observed_travel(&ctx.reference)
+        .max(fits[1].as_ref().map_or(0.0, state_range))
+        .max(revolute.map_or(0.0, |f| radius_of(&f.model, &f.centroid) * state_range(f)));
     let rotation = if with_rot {
-        observed_rotation(&samples)
+        observed_rotation(&samples).max(revolute.map_or(0.0, state_range))
     } else {
         0.0
     };
@@ -1009,28 +1014,42 @@ fn axis_uncertainty(
     )
 }
 
-/// Stretches of time the delete-one jackknife of [`jackknife_uncertainty`] leaves out in turn.
+/// Runs (of time, then of state) the delete-one jackknife of [`jackknife_uncertainty`] leaves
+/// out in turn.
 const JACKKNIFE_BLOCKS: usize = 4;
 
 /// Delete-a-block jackknife of the axis direction and the axis line (radians, metres): the
-/// inliers are cut into [`JACKKNIFE_BLOCKS`] runs in time, the model is refined without each
-/// run in turn (from the full fit, states kept), and the spread of the refits about the full
-/// fit, `sqrt((B − 1)/B · Σ d²)`, is the uncertainty. A refit that cannot move (too few
-/// samples left) adds nothing.
+/// inliers are cut into [`JACKKNIFE_BLOCKS`] runs, the model is refined without each run in
+/// turn (from the full fit, states kept), and the spread of the refits about the full fit,
+/// `sqrt((B − 1)/B · Σ d²)`, is the uncertainty. The runs are taken twice, in time (errors
+/// that stay put for a while: one marker's bias while it is the one seen, a stretch of poor
+/// views) and along the state (errors that follow the pose: a marker's bias that grows as it
+/// turns away from the cameras), and the larger spread of each figure is kept. A refit that
+/// cannot move (too few samples left) adds nothing.
 fn jackknife_uncertainty(fit: &Fitted, ctx: &Context<'_>) -> (f64, f64) {
-    let inlier_index: Vec<usize> = (0..fit.inliers.len()).filter(|&i| fit.inliers[i]).collect();
+    let in_time: Vec<usize> = (0..fit.inliers.len()).filter(|&i| fit.inliers[i]).collect();
+    let mut along_state = in_time.clone();
+    along_state.sort_by(|&a, &b| fit.states[a].total_cmp(&fit.states[b]));
+    let (time_axis, time_anchor) = jackknife_in_runs(fit, ctx, &in_time);
+    let (state_axis, state_anchor) = jackknife_in_runs(fit, ctx, &along_state);
+    (time_axis.max(state_axis), time_anchor.max(state_anchor))
+}
+
+/// The jackknife of [`jackknife_uncertainty`] with the inliers cut into runs in the order of
+/// `ordered`.
+fn jackknife_in_runs(fit: &Fitted, ctx: &Context<'_>, ordered: &[usize]) -> (f64, f64) {
     let blocks = JACKKNIFE_BLOCKS;
-    if inlier_index.len() < 4 * blocks {
+    if ordered.len() < 4 * blocks {
         return (0.0, 0.0);
     }
     let full_anchor = anchor_of(&fit.model, &fit.centroid, &ctx.reference_in_child);
     let axis = fit.model.axis;
     let (mut sum_axis, mut sum_anchor) = (0.0, 0.0);
     for b in 0..blocks {
-        let lo = inlier_index.len() * b / blocks;
-        let hi = inlier_index.len() * (b + 1) / blocks;
+        let lo = ordered.len() * b / blocks;
+        let hi = ordered.len() * (b + 1) / blocks;
         let mut inliers = fit.inliers.clone();
-        for &i in &inlier_index[lo..hi] {
+        for &i in &ordered[lo..hi] {
             inliers[i] = false;
         }
         let mut model = fit.model;

@@ -164,6 +164,23 @@ struct Candidate {
     fit: JointFit,
 }
 
+/// How much larger a share of outliers a link's fit on another movable link may have than its
+/// fit on the base, for that link to count as its parent.
+const REPARENT_OUTLIER_SLACK: f64 = 0.05;
+
+/// Whether a link's fit `on_other` (relative to another movable link) explains its motion
+/// better than its fit `on_base`: a joint there too, with under `residual_ratio` of the base
+/// fit's residual and no more outliers (within [`REPARENT_OUTLIER_SLACK`]). A fit that calls
+/// the samples it cannot explain outliers has a small residual over the rest: a fridge door
+/// seen from its freezer drawer is still while the drawer slides, and those samples are its
+/// outliers there. Rigid on the base yet moving on another link is not a joint of ours.
+fn explains_better(on_other: &JointFit, on_base: &JointFit, residual_ratio: f64) -> bool {
+    on_other.kind != JointKind::Rigid
+        && on_base.kind != JointKind::Rigid
+        && on_other.residual_rms_mm < residual_ratio * on_base.residual_rms_mm
+        && on_other.outlier_fraction <= on_base.outlier_fraction + REPARENT_OUTLIER_SLACK
+}
+
 fn fit_on(
     tracking: &Tracking,
     parent: usize,
@@ -281,16 +298,8 @@ pub fn annotate_take(
             let Some(c) = fit_on(&tracking, other, child, &options.fit)? else {
                 continue;
             };
-            if c.fit.kind == JointKind::Rigid {
-                continue;
-            }
-            let better = match base_fit {
-                Some(b) if b.fit.kind != JointKind::Rigid => {
-                    c.fit.residual_rms_mm < options.reparent_residual_ratio * b.fit.residual_rms_mm
-                }
-                // On the base it looks rigid, yet it moves on another link: not a joint of ours.
-                _ => false,
-            };
+            let better = base_fit
+                .is_some_and(|b| explains_better(&c.fit, &b.fit, options.reparent_residual_ratio));
             if better
                 && best
                     .as_ref()
@@ -526,7 +535,8 @@ mod tests {
     use pokenet_geom::Transform;
     use pokenet_geom::frame::{Camera, Link};
 
-    use super::{longest_gap, static_pose};
+    use super::{explains_better, longest_gap, static_pose};
+    use crate::{JointFit, JointKind};
 
     #[test]
     fn longest_gap_is_the_longest_run_hidden_between_two_sightings() {
@@ -538,6 +548,43 @@ mod tests {
         assert_eq!(longest_gap(&seen("...xxx...")), None);
         assert_eq!(longest_gap(&seen("")), None);
         assert_eq!(longest_gap(&seen("x.x")), Some((0, 2)));
+    }
+
+    /// A fit of `kind` with the given residual and outlier share.
+    fn fit_with(kind: JointKind, residual_rms_mm: f64, outlier_fraction: f64) -> JointFit {
+        JointFit {
+            kind,
+            axis: None,
+            states: Vec::new(),
+            observed_range: [0.0, 0.0],
+            state_sigma: 0.0,
+            residual_rms_mm,
+            residual_rms_deg: None,
+            sigma_position_mm: 0.0,
+            sigma_rotation_deg: None,
+            outlier_fraction,
+            inliers: Vec::new(),
+            candidates: Vec::new(),
+            bic_margin: None,
+            operations: Vec::new(),
+        }
+    }
+
+    /// The virtual lab's fridge-0046: seen from its freezer drawer, the door is still while the
+    /// drawer slides, and those samples (a third) are outliers of a small-residual prismatic
+    /// fit; the door was put on the drawer. A rack riding on a door is still put on it.
+    #[test]
+    fn a_fit_that_calls_a_third_of_the_samples_outliers_does_not_take_the_link_off_the_base() {
+        let door_on_base = fit_with(JointKind::Revolute, 1.3, 0.02);
+        let door_on_drawer = fit_with(JointKind::Prismatic, 0.2, 0.32);
+        assert!(!explains_better(&door_on_drawer, &door_on_base, 0.5));
+        let rack_on_base = fit_with(JointKind::Revolute, 9.0, 0.08);
+        let rack_on_door = fit_with(JointKind::Prismatic, 0.3, 0.03);
+        assert!(explains_better(&rack_on_door, &rack_on_base, 0.5));
+        // Rigid on either side is never a reason to move the link.
+        let still = fit_with(JointKind::Rigid, 0.1, 0.0);
+        assert!(!explains_better(&rack_on_door, &still, 0.5));
+        assert!(!explains_better(&still, &rack_on_base, 0.5));
     }
 
     #[test]

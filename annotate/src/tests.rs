@@ -562,6 +562,61 @@ fn uncertainty_stays_honest_when_a_biased_marker_takes_over_midway() {
     );
 }
 
+/// A door on `axis` through `anchor`, its markers' centroid at `p0` when closed: still until
+/// sample `rest`, opened by `open_rad` over `swing` samples, held open for `hold`, closed over
+/// `swing`, still for the rest of `n`; Gaussian noise of (position m, rotation rad) `still`
+/// and `moving` per component.
+struct DoorOpenedOnce {
+    axis: Unit<Vector3<f64>>,
+    anchor: Vector3<f64>,
+    p0: Vector3<f64>,
+    open_rad: f64,
+    n: usize,
+    rest: usize,
+    swing: usize,
+    hold: usize,
+    still: (f64, f64),
+    moving: (f64, f64),
+}
+
+impl DoorOpenedOnce {
+    fn fit(&self, seed: u64) -> JointFit {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (opened, closing) = (self.rest + self.swing, self.rest + self.swing + self.hold);
+        let poses: Vec<_> = (0..self.n)
+            .map(|i| {
+                let (f, moving) = if i < self.rest {
+                    (0.0, false)
+                } else if i < opened {
+                    (smoothstep((i - self.rest) as f64 / self.swing as f64), true)
+                } else if i < closing {
+                    (1.0, false)
+                } else if i < closing + self.swing {
+                    (
+                        1.0 - smoothstep((i - closing) as f64 / self.swing as f64),
+                        true,
+                    )
+                } else {
+                    (0.0, false)
+                };
+                let rot = UnitQuaternion::from_axis_angle(&self.axis, f * self.open_rad);
+                let (sigma_p, sigma_r) = if moving { self.moving } else { self.still };
+                let dp = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_p;
+                let dr = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_r;
+                Transform::<ParentLink, ChildLink>::from_parts(
+                    self.anchor + rot * (self.p0 - self.anchor) + dp,
+                    UnitQuaternion::from_scaled_axis(dr) * rot,
+                )
+            })
+            .collect();
+        fit_joint(
+            &PoseTrack::from_poses(&poses).unwrap(),
+            &FitOptions::default(),
+        )
+        .unwrap()
+    }
+}
+
 /// A door still for most of the take, opened once, briefly, its moving samples forty times
 /// noisier than its still ones (motion blur, the cameras' time offset; the virtual lab's
 /// fridge-0013 door: 0.05 mm still, about 1 mm and spikes of centimetres moving). With a
@@ -569,44 +624,53 @@ fn uncertainty_stays_honest_when_a_biased_marker_takes_over_midway() {
 /// motion as outliers won (fails so before the still samples' prior).
 #[test]
 fn a_door_opened_briefly_is_revolute_not_a_still_link_with_its_motion_as_outliers() {
-    let mut rng = ChaCha8Rng::seed_from_u64(13);
-    let axis = Unit::new_normalize(Vector3::new(0.02, 1.0, -0.01));
     let anchor = Vector3::new(0.3, -0.4, 1.9);
-    let p0 = anchor + Vector3::new(-0.35, 0.1, 0.05);
-    let n = 250;
-    let mut poses = Vec::new();
-    for i in 0..n {
-        // Still for 85 samples, opened to 90° over 45, still open for 10, closed over 45,
-        // still for the rest.
-        let (f, moving) = match i {
-            0..85 => (0.0, false),
-            85..130 => (smoothstep((i - 85) as f64 / 45.0), true),
-            130..140 => (1.0, false),
-            140..185 => (1.0 - smoothstep((i - 140) as f64 / 45.0), true),
-            _ => (0.0, false),
-        };
-        let rot = UnitQuaternion::from_axis_angle(&axis, f * PI / 2.0);
-        let (sigma_p, sigma_r) = if moving {
-            (0.002, 1.0_f64.to_radians())
-        } else {
-            (0.00005, 0.03_f64.to_radians())
-        };
-        let dp = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_p;
-        let dr = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_r;
-        poses.push(Transform::<ParentLink, ChildLink>::from_parts(
-            anchor + rot * (p0 - anchor) + dp,
-            UnitQuaternion::from_scaled_axis(dr) * rot,
-        ));
-    }
-    let fit = fit_joint(
-        &PoseTrack::from_poses(&poses).unwrap(),
-        &FitOptions::default(),
-    )
-    .unwrap();
+    let door = DoorOpenedOnce {
+        axis: Unit::new_normalize(Vector3::new(0.02, 1.0, -0.01)),
+        anchor,
+        p0: anchor + Vector3::new(-0.35, 0.1, 0.05),
+        open_rad: PI / 2.0,
+        n: 250,
+        rest: 85,
+        swing: 45,
+        hold: 10,
+        still: (0.00005, 0.03_f64.to_radians()),
+        moving: (0.002, 1.0_f64.to_radians()),
+    };
+    let fit = door.fit(13);
     assert_eq!(fit.kind, JointKind::Revolute, "{:#?}", fit.candidates);
     let found = fit.axis.unwrap().direction.into_inner();
-    let axis_deg = pokenet_geom::safe_acos(found.dot(&axis).abs()).to_degrees();
+    let axis_deg = pokenet_geom::safe_acos(found.dot(&door.axis).abs()).to_degrees();
     assert!(axis_deg < 0.5, "axis {axis_deg:.3}°");
     let span = fit.observed_range[1] - fit.observed_range[0];
     assert!((span.to_degrees() - 90.0).abs() < 2.0, "range {span}");
+}
+
+/// A door opened for a few seconds of a long take moves in under 15 % of its samples, so the
+/// 85th percentile of its travel from the start is zero; the minimum-motion gate must still
+/// see the motion the revolute model's inliers span (the virtual lab's storage_furniture-0053
+/// left door: 33° in 44 of 309 frame sets, labelled "never moved" before).
+#[test]
+fn a_door_moved_in_under_a_seventh_of_the_take_passes_the_minimum_motion_gate() {
+    let anchor = Vector3::new(-0.2, 0.1, 1.6);
+    let fit = DoorOpenedOnce {
+        axis: Unit::new_normalize(Vector3::new(0.01, -1.0, 0.02)),
+        anchor,
+        p0: anchor + Vector3::new(0.45, 0.0, 0.1),
+        open_rad: 33.0_f64.to_radians(),
+        n: 309,
+        rest: 150,
+        swing: 20,
+        hold: 4,
+        still: (0.0001, 0.05_f64.to_radians()),
+        moving: (0.0005, 0.2_f64.to_radians()),
+    }
+    .fit(53);
+    assert_eq!(fit.kind, JointKind::Revolute, "{:#?}", fit.candidates);
+    let span = fit.observed_range[1] - fit.observed_range[0];
+    assert!(
+        (span.to_degrees() - 33.0).abs() < 1.0,
+        "range {:.2}°",
+        span.to_degrees()
+    );
 }
