@@ -495,11 +495,8 @@ impl PosedObject {
     /// The object at `q`, with the hand (when given) holding the handle of the given joint.
     fn new(object: &ArticulatedObject, q: &[f64], hand: Option<(&HandModel, usize)>) -> Self {
         let world_from_link = object.link_poses(q);
-        let world_from_hand = hand.map(|(hand, joint)| {
-            let j = &object.joints[joint];
-            let pose = world_from_link[j.child];
-            hand.grasp_pose(&(pose * j.handle), &(pose * j.handle_normal))
-        });
+        let world_from_hand =
+            hand.map(|(hand, joint)| hand.holding(object, &world_from_link, joint));
         let object_meshes = object
             .links
             .iter()
@@ -561,14 +558,11 @@ impl PosedObject {
         // half a margin and a whole one out along either edge and diagonally.
         let margin = (sticker_side_m - side_m) / 2.0;
         let around_corners = marker_corners(side_m).into_iter().flat_map(|c| {
-            let (out_x, out_y) = (c.x.signum(), c.y.signum());
-            [0.0, 0.5, 1.0].into_iter().flat_map(move |m| {
-                [(1.0, 0.0), (0.0, 1.0), (1.0, 1.0)]
-                    .into_iter()
-                    .filter(move |_| m > 0.0)
-                    .map(move |(a, b)| c + Vector3::new(a * out_x, b * out_y, 0.0) * (m * margin))
-                    .chain((m == 0.0).then_some(c))
-            })
+            let out = Vector3::new(c.x.signum(), c.y.signum(), 0.0) * margin;
+            let margin_points = [0.5, 1.0].into_iter().flat_map(move |m| {
+                [out.x * Vector3::x(), out.y * Vector3::y(), out].map(|d| c + d * m)
+            });
+            std::iter::once(c).chain(margin_points)
         });
         std::iter::once(centre)
             .chain(around_corners.map(lifted))

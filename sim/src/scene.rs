@@ -313,6 +313,19 @@ impl HandModel {
         self.frame(&(grasp + n * 0.015), &arm, &n)
     }
 
+    /// The hand pose holding the handle of `object`'s `joint`, the links at `world_from_link`.
+    #[must_use]
+    pub fn holding(
+        &self,
+        object: &ArticulatedObject,
+        world_from_link: &[Isometry3<f64>],
+        joint: usize,
+    ) -> Isometry3<f64> {
+        let j = &object.joints[joint];
+        let pose = world_from_link[j.child];
+        self.grasp_pose(&(pose * j.handle), &(pose * j.handle_normal))
+    }
+
     /// The hand pose at rest, forearm hanging down.
     #[must_use]
     pub fn rest_pose(&self) -> Isometry3<f64> {
@@ -372,11 +385,7 @@ impl SceneModel {
         let q = script.states_at(t_s);
         let poses = self.object.link_poses(&q);
         let world_from_hand = self.hand.as_ref().and_then(|hand| {
-            let grasp_of = |joint: usize| {
-                let j = &self.object.joints[joint];
-                let pose = poses[j.child];
-                hand.grasp_pose(&(pose * j.handle), &(pose * j.handle_normal))
-            };
+            let grasp_of = |joint: usize| hand.holding(&self.object, &poses, joint);
             match *script.hand_at(t_s)? {
                 HandSegment::Away { .. } => None,
                 HandSegment::Hold { joint, .. } => Some(grasp_of(joint)),
