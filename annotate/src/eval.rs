@@ -57,18 +57,21 @@ fn point_line_distance(p: &Point3<f64>, a: &Point3<f64>, d: &Vector3<f64>) -> f6
 }
 
 /// Mean |state error| over a label's inlier frames (radians or metres). The truth is taken
-/// relative to the frame the label is zero at, its first inlier (the labels' convention), and
-/// signed by the axes (`sign`). `None` where nothing can be compared.
+/// relative to the frame the label is zero at (`zero_frame`, or for labels without one their
+/// first inlier), and signed by the axes (`sign`). `None` where nothing can be compared.
 fn mean_state_error(
     states: &[Option<f64>],
     inlier: &[bool],
+    zero_frame: Option<usize>,
     sign: f64,
     truth_at: impl Fn(usize) -> Option<f64>,
 ) -> Option<f64> {
-    let first = states
-        .iter()
-        .zip(inlier)
-        .position(|(q, &inlier)| q.is_some() && inlier)?;
+    let first = zero_frame.or_else(|| {
+        states
+            .iter()
+            .zip(inlier)
+            .position(|(q, &inlier)| q.is_some() && inlier)
+    })?;
     let t0 = truth_at(first)?;
     let errs: Vec<f64> = states
         .iter()
@@ -131,14 +134,16 @@ pub fn evaluate(labels: &Labels, truth: &GroundTruth) -> Option<TakeEval> {
                 );
             }
             let sign = dot.signum();
-            e.state_error = mean_state_error(&l.states, &l.inlier, sign, |f| truth_states(f, ji))
-                .map(|mean| {
-                    if e.true_kind == JointKind::Revolute {
-                        mean.to_degrees()
-                    } else {
-                        mean * 1000.0
-                    }
-                });
+            e.state_error = mean_state_error(&l.states, &l.inlier, l.zero_frame, sign, |f| {
+                truth_states(f, ji)
+            })
+            .map(|mean| {
+                if e.true_kind == JointKind::Revolute {
+                    mean.to_degrees()
+                } else {
+                    mean * 1000.0
+                }
+            });
         }
         joints.push(e);
     }
@@ -176,13 +181,27 @@ mod tests {
         let truth = |f: usize| Some(0.1 * f as f64);
         let states = [None, Some(-0.5), Some(0.0), Some(0.11), Some(0.2)];
         let inlier = [false, false, true, true, true];
-        let e = mean_state_error(&states, &inlier, 1.0, truth).unwrap();
+        let e = mean_state_error(&states, &inlier, None, 1.0, truth).unwrap();
         assert!((e - 0.01 / 3.0).abs() < 1e-12, "{e}");
         // An axis flipped against the truth flips the truth's states.
         let flipped: Vec<Option<f64>> = states.iter().map(|q| q.map(|q| -q)).collect();
-        let e = mean_state_error(&flipped, &inlier, -1.0, truth).unwrap();
+        let e = mean_state_error(&flipped, &inlier, None, -1.0, truth).unwrap();
         assert!((e - 0.01 / 3.0).abs() < 1e-12, "{e}");
         // No inlier: nothing to compare.
-        assert!(mean_state_error(&states, &[false; 5], 1.0, truth).is_none());
+        assert!(mean_state_error(&states, &[false; 5], None, 1.0, truth).is_none());
+    }
+
+    #[test]
+    fn state_error_is_measured_from_the_zero_frame_the_label_names() {
+        // Zero at frame 3 (its first inlier, frame 2, measured poorly): right relative to
+        // frame 3 everywhere but frame 2, off by 0.02 rad.
+        let truth = |f: usize| Some(0.1 * f as f64);
+        let states = [None, None, Some(-0.12), Some(0.0), Some(0.1)];
+        let inlier = [false, false, true, true, true];
+        let e = mean_state_error(&states, &inlier, Some(3), 1.0, truth).unwrap();
+        assert!((e - 0.02 / 3.0).abs() < 1e-12, "{e}");
+        // Read as zero at the first inlier, they are off by 0.12, 0.1 and 0.1 rad.
+        let e = mean_state_error(&states, &inlier, None, 1.0, truth).unwrap();
+        assert!((e - 0.32 / 3.0).abs() < 1e-12, "{e}");
     }
 }

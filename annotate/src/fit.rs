@@ -119,11 +119,17 @@ pub struct JointFit {
     pub kind: JointKind,
     /// Axis geometry; `None` for a rigid joint.
     pub axis: Option<JointAxis>,
-    /// Per-sample state: radians (revolute) or metres (prismatic), zero at the first sample
-    /// (the first inlier where sample 0 is an outlier; where the joint rests at the start,
-    /// the mean over that rest); all zero for a rigid joint. Outliers
-    /// carry the state that best explains them; see `inliers`.
+    /// Per-sample state: radians (revolute) or metres (prismatic), zero at
+    /// [`JointFit::zero_sample`] (where the joint rests at the start, the mean over that rest);
+    /// all zero for a rigid joint. Outliers carry the state that best explains them; see
+    /// `inliers`.
     pub states: Vec<f64>,
+    /// The sample the states are zero at: the first inlier, or where the track carries pose
+    /// sigmas ([`PoseTrack::with_pose_sigmas`]) and the joint is already moving there, the
+    /// first inlier measured at least as well as the median inlier. A first view through the
+    /// demonstrator's fingers or at a grazing angle is off by up to a few degrees, and a zero
+    /// there offsets every state by as much.
+    pub zero_sample: usize,
     /// Observed range of the inlier states `[min, max]`: what the demonstration showed, not
     /// mechanical limits.
     pub observed_range: [f64; 2],
@@ -1104,6 +1110,7 @@ fn finish(
             kind,
             axis: None,
             states: vec![0.0; n],
+            zero_sample: fit.inliers.iter().position(|v| *v).unwrap_or(0),
             observed_range: [0.0, 0.0],
             state_sigma: 0.0,
             residual_rms_mm,
@@ -1159,33 +1166,81 @@ fn finish(
         _ => ctx.options.onset.min_threshold_rad,
     };
     let threshold = (ctx.options.onset.sigmas * state_sigma).max(floor);
-    let mut operations = onset::detect(
-        &fit.states,
-        &fit.inliers,
-        track.timestamps_ns(),
-        threshold,
-        &ctx.options.onset,
-    );
+    // Per sample, its state σ over the typical inlier's (a far, small marker alone in view
+    // scatters by degrees): onsets need a move beyond the threshold times it.
+    let scales: Vec<f64> = state_sigmas(track, &fit.model, ctx.samples)
+        .map(|sigmas| {
+            let mut typical: Vec<f64> = (0..n)
+                .filter(|&i| fit.inliers[i])
+                .map(|i| sigmas[i])
+                .collect();
+            typical.sort_by(f64::total_cmp);
+            let median = typical.get(typical.len() / 2).copied().unwrap_or(0.0);
+            sigmas
+                .iter()
+                .map(|s| {
+                    if median > 0.0 {
+                        (s / median).max(1.0)
+                    } else {
+                        1.0
+                    }
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let detect = |states: &[f64]| {
+        onset::detect(
+            states,
+            &fit.inliers,
+            &scales,
+            track.timestamps_ns(),
+            threshold,
+            &ctx.options.onset,
+        )
+    };
+    let mut operations = detect(&fit.states);
     // Where the joint rests at the start, its zero is the mean state of that rest, which is
-    // the first sample's state with less noise.
-    if let Some(onset_sample) = operations.first().map(|op| op.onset_sample) {
-        let rest: Vec<f64> = (first..onset_sample)
-            .filter(|&i| fit.inliers[i])
-            .map(|i| fit.states[i])
-            .collect();
+    // the first sample's state with less noise. Where it is already moving, the first
+    // well-measured inlier's state.
+    let rest: Vec<f64> = operations
+        .first()
+        .map(|op| {
+            (first..op.onset_sample)
+                .filter(|&i| {
+                    let scale = scales.get(i).copied().unwrap_or(1.0);
+                    fit.inliers[i]
+                        && scale <= onset::REST_MAX_SCALE
+                        && fit.states[i].abs() <= threshold * scale.max(1.0)
+                })
+                .map(|i| fit.states[i])
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut zero_sample = first;
+    let shift = if rest.len() > 1 {
+        #[allow(clippy::cast_precision_loss)]
+        Some(rest.iter().sum::<f64>() / rest.len() as f64)
+    } else {
+        well_measured_zero(track, kind, &fit.inliers)
+            .filter(|&z| z != first)
+            .map(|z| {
+                zero_sample = z;
+                fit.states[z]
+            })
+    };
+    if let Some(shift) = shift {
+        for q in &mut fit.states {
+            *q -= shift;
+        }
         if rest.len() > 1 {
-            #[allow(clippy::cast_precision_loss)]
-            let mean = rest.iter().sum::<f64>() / rest.len() as f64;
-            for q in &mut fit.states {
-                *q -= mean;
+            operations = detect(&fit.states);
+        } else {
+            // Found from the first sample's state, which the detector takes as the first rest;
+            // only their states move.
+            for op in &mut operations {
+                op.from_state -= shift;
+                op.to_state -= shift;
             }
-            operations = onset::detect(
-                &fit.states,
-                &fit.inliers,
-                track.timestamps_ns(),
-                threshold,
-                &ctx.options.onset,
-            );
         }
     }
     // Sign: the first operation moves positive.
@@ -1223,6 +1278,7 @@ fn finish(
             anchor_sigma_mm: anchor_sigma_m * 1e3,
         }),
         states: fit.states,
+        zero_sample,
         observed_range: [lo, hi],
         state_sigma,
         residual_rms_mm,
@@ -1235,6 +1291,49 @@ fn finish(
         bic_margin,
         operations,
     }
+}
+
+/// Per sample, the 1σ of its state from the track's pose sigmas: a revolute joint's from the
+/// rotation and from the position's turn about the axis at its radius, combined; a prismatic
+/// joint's from the position. `None` without pose sigmas.
+fn state_sigmas(track: &PoseTrack, model: &Model, samples: &[Sample]) -> Option<Vec<f64>> {
+    let sigmas = track.pose_sigmas()?;
+    Some(
+        sigmas
+            .iter()
+            .zip(samples)
+            .map(|(sigma, sample)| match model.kind {
+                JointKind::Revolute => {
+                    let v = sample.pos - model.anchor;
+                    let radius = (v - model.axis * v.dot(&model.axis)).norm();
+                    let mut information = (radius / sigma.translation_m.max(1e-12)).powi(2);
+                    if sample.rot.is_some() {
+                        information += sigma.rotation_rad.max(1e-12).powi(-2);
+                    }
+                    information.max(1e-300).sqrt().recip()
+                }
+                _ => sigma.translation_m,
+            })
+            .collect(),
+    )
+}
+
+/// The first inlier whose state is measured at least as well as the median inlier's, by the
+/// track's pose sigmas: rotation for a revolute joint, translation for a prismatic one. `None`
+/// where the track has none or no inlier.
+fn well_measured_zero(track: &PoseTrack, kind: JointKind, inliers: &[bool]) -> Option<usize> {
+    let sigmas = track.pose_sigmas()?;
+    let of = |i: usize| match kind {
+        JointKind::Prismatic => sigmas[i].translation_m,
+        _ => sigmas[i].rotation_rad,
+    };
+    let mut values: Vec<f64> = (0..inliers.len()).filter(|&i| inliers[i]).map(of).collect();
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let median = values[values.len() / 2];
+    (0..inliers.len()).find(|&i| inliers[i] && of(i) <= median)
 }
 
 /// E-step over the `active` samples: inlier posteriors into `weights`, and the inlier flags

@@ -9,8 +9,11 @@
 //! - `joints[]`: per movable link, the joint to its parent: `kind` (`revolute` | `prismatic`),
 //!   unit `axis` and `anchor_m` (the axis point nearest the link's markers) in `frame` at the
 //!   take's first frame, their 1σ (`axis_sigma_deg`, `anchor_sigma_mm`), `states[f]` (radians or
-//!   metres, zero at the joint's first inlier frame, or the mean over a rest there; positive in
-//!   the first operation; `null` where the link or its parent was unseen), `inlier[f]`,
+//!   metres, zero at frame `zero_frame`: the joint's first inlier frame, or the mean over a
+//!   rest there, or where the joint is already moving in its first inlier frame and that
+//!   frame's pose was measured worse than the median, the first inlier frame measured at least
+//!   as well; positive in the first operation; `null` where the link or its parent was unseen),
+//!   `inlier[f]`,
 //!   `observed_range` (what the demonstration showed, not the mechanism's limits), fit QA
 //!   figures and `operations` (onset and end times of each time it was moved).
 //! - `order`: joint names by their first operation.
@@ -110,6 +113,10 @@ pub struct JointLabel {
     pub states: Vec<Option<f64>>,
     /// Per frame: the sample fitted the model (not an outlier).
     pub inlier: Vec<bool>,
+    /// The frame the states are zero at (`null` in labels written before it: their first
+    /// inlier frame).
+    #[serde(default)]
+    pub zero_frame: Option<usize>,
     /// 1σ of one state, in `state_unit`.
     pub state_sigma: f64,
     /// `[min, max]` of the states shown.
@@ -325,6 +332,7 @@ mod tests {
                 state_unit: "rad".into(),
                 states: vec![Some(0.0), None, Some(0.5)],
                 inlier: vec![true, false, true],
+                zero_frame: Some(0),
                 state_sigma: 0.001,
                 observed_range: [0.0, 0.5],
                 residual_rms_mm: 0.3,

@@ -55,8 +55,10 @@
 //!   positive states move the child along the axis. Revolute: positive states turn the child
 //!   about the axis by the right-hand rule.
 //! - **State zero**: the first sample (the first inlier if sample 0 is an outlier; where the
-//!   joint rests at the start, the mean state of that rest). States are continuous (revolute
-//!   states are unwrapped, so they may pass ±π).
+//!   joint rests at the start, the mean state of that rest; where it is already moving and
+//!   the track carries pose sigmas, the first inlier measured at least as well as the median
+//!   one: [`JointFit::zero_sample`]). States are continuous (revolute states are unwrapped, so
+//!   they may pass ±π).
 //! - **Anchor**: the point of the axis line nearest the centroid of the reference point's
 //!   inlier positions (the tracked point, the child origin, or
 //!   [`FitOptions::reference_point_in_child_m`]).
@@ -102,7 +104,7 @@ pub use stitch::{
 };
 pub use track::{ChildLink, ParentLink, PoseTrack};
 pub use tracking::{
-    DetachedGroup, LinkTracking, RecordingCheck, TrackOptions, TrackedFrame, Tracking,
+    DetachedGroup, LinkTracking, PoseSigma, RecordingCheck, TrackOptions, TrackedFrame, Tracking,
     check_recording, detect_only, track_take,
 };
 

@@ -48,11 +48,19 @@ pub struct Operation {
     pub to_state: f64,
 }
 
+/// A sample whose state σ is over this many times the typical one's takes no part in a rest.
+pub(crate) const REST_MAX_SCALE: f64 = 3.0;
+
 /// Finds operations in `states` (only inlier samples count). The first rest state is zero
-/// (the states' zero is the first sample).
+/// (the states' zero is the first sample). `scales` (empty: all 1) say how many times the
+/// typical state σ each sample's is: a sample has moved when it is more than `threshold` times
+/// its scale from the rest; one over [`REST_MAX_SCALE`] that is off the rest by less than that
+/// neither counts nor breaks a run, and rests are judged by samples within it (a far, small
+/// marker alone in view scatters by degrees).
 pub(crate) fn detect(
     states: &[f64],
     inliers: &[bool],
+    scales: &[f64],
     timestamps_ns: Option<&[i64]>,
     threshold: f64,
     options: &OnsetOptions,
@@ -61,6 +69,7 @@ pub(crate) fn detect(
     if index.is_empty() {
         return Vec::new();
     }
+    let scale = |i: usize| scales.get(i).copied().unwrap_or(1.0).max(1.0);
     let hold = options.hold_samples.max(1);
     let rest = options.rest_samples.max(2);
     let mut operations = Vec::new();
@@ -72,15 +81,20 @@ pub(crate) fn detect(
         if moving {
             if k + 1 >= rest {
                 let window = &index[k + 1 - rest..=k];
-                let (lo, hi) = window
+                let measured: Vec<f64> = window
                     .iter()
-                    .fold((f64::INFINITY, f64::NEG_INFINITY), |a, &j| {
-                        (a.0.min(states[j]), a.1.max(states[j]))
+                    .filter(|&&j| scale(j) <= REST_MAX_SCALE)
+                    .map(|&j| states[j])
+                    .collect();
+                let (lo, hi) = measured
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |a, &q| {
+                        (a.0.min(q), a.1.max(q))
                     });
                 let onset = operations.last().map_or(0, |o: &Operation| o.onset_sample);
-                if hi - lo <= threshold && window[0] > onset {
+                if 2 * measured.len() >= rest && hi - lo <= threshold && window[0] > onset {
                     #[allow(clippy::cast_precision_loss)]
-                    let mean = window.iter().map(|&j| states[j]).sum::<f64>() / rest as f64;
+                    let mean = measured.iter().sum::<f64>() / measured.len() as f64;
                     if let Some(op) = operations.last_mut() {
                         op.end_sample = Some(window[0]);
                         op.to_state = mean;
@@ -93,7 +107,13 @@ pub(crate) fn detect(
             }
             continue;
         }
-        if (states[i] - reference).abs() > threshold {
+        let off = (states[i] - reference).abs();
+        if scale(i) > REST_MAX_SCALE && off > threshold && off <= threshold * scale(i) {
+            // Off the rest, but within what so poor a view scatters by: neither a move nor a
+            // sign of rest, so it neither counts nor breaks a run.
+            continue;
+        }
+        if off > threshold * scale(i) {
             if run == 0 {
                 run_start = Some(k);
             }
@@ -142,6 +162,7 @@ mod tests {
         let ops = detect(
             &states,
             &inliers,
+            &[],
             Some(&times),
             0.02,
             &OnsetOptions::default(),
@@ -155,12 +176,86 @@ mod tests {
         assert!(ops[1].to_state.abs() < 0.01, "{ops:?}");
     }
 
+    /// A still stretch measured ten times worse, scattering by 0.3 (three times the
+    /// threshold), starts no operation when its scales say so, and does without them; the
+    /// opening after it is found either way, and its rest is judged by the well-measured
+    /// samples.
+    #[test]
+    fn a_stretch_measured_poorly_starts_no_operation() {
+        let n = 120;
+        let mut states = vec![0.0; n];
+        let mut scales = vec![1.0; n];
+        for i in 10..50 {
+            states[i] = if i % 2 == 0 { 0.3 } else { -0.3 };
+            scales[i] = 10.0;
+        }
+        for (i, q) in states.iter_mut().enumerate().skip(70) {
+            *q = (((i - 70) as f64) / 10.0).min(1.0);
+        }
+        // A poorly measured sample in the final rest, far off.
+        states[85] = 1.5;
+        scales[85] = 10.0;
+        let inliers = vec![true; n];
+        let options = OnsetOptions::default();
+        let plain = detect(&states, &inliers, &[], None, 0.1, &options);
+        assert_eq!(plain[0].onset_sample, 10, "{plain:?}");
+        let ops = detect(&states, &inliers, &scales, None, 0.1, &options);
+        assert_eq!(ops.len(), 1, "{ops:?}");
+        assert_eq!(ops[0].onset_sample, 72, "{ops:?}");
+        assert!((ops[0].to_state - 1.0).abs() < 0.01, "{ops:?}");
+        assert_eq!(ops[0].end_sample, Some(79), "{ops:?}");
+        let unscaled_rest = detect(&states, &inliers, &[], None, 0.1, &options);
+        assert!(
+            unscaled_rest.iter().any(|o| o.end_sample == Some(86)),
+            "{unscaled_rest:?}"
+        );
+    }
+
+    /// A pull whose every other view is measured forty times worse (a hand over the drawer's
+    /// only marker): those views neither count as moved nor break the run of the ones that
+    /// did, so the onset is where the pull starts, not where it ends (the virtual lab's
+    /// washing_machine-0006 detergent drawer, whose rest then took in half the pull).
+    #[test]
+    fn poorly_measured_views_in_a_motion_do_not_delay_its_onset() {
+        let n = 100;
+        let states: Vec<f64> = (0..n)
+            .map(|i: usize| (i.saturating_sub(20) as f64 * 0.05).min(2.0))
+            .collect();
+        let scales: Vec<f64> = (0..n)
+            .map(|i| {
+                if (20..60).contains(&i) && i % 2 == 1 {
+                    40.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let ops = detect(
+            &states,
+            &vec![true; n],
+            &scales,
+            None,
+            0.1,
+            &OnsetOptions::default(),
+        );
+        assert_eq!(ops.len(), 1, "{ops:?}");
+        assert!((22..=26).contains(&ops[0].onset_sample), "{ops:?}");
+        assert!((ops[0].to_state - 2.0).abs() < 0.01, "{ops:?}");
+    }
+
     #[test]
     fn a_single_spike_is_not_an_onset() {
         let mut states = vec![0.0; 50];
         states[10] = 1.0;
         states[11] = 1.0;
-        let ops = detect(&states, &[true; 50], None, 0.1, &OnsetOptions::default());
+        let ops = detect(
+            &states,
+            &[true; 50],
+            &[],
+            None,
+            0.1,
+            &OnsetOptions::default(),
+        );
         assert!(ops.is_empty(), "{ops:?}");
     }
 }

@@ -15,8 +15,8 @@ use crate::labels::{
     TakeInfo,
 };
 use crate::{
-    AnnotateError, FitOptions, JointFit, JointKind, PoseTrack, TrackOptions, Tracking, fit_joint,
-    stitch_detached_groups, track_take,
+    AnnotateError, FitOptions, JointFit, JointKind, PoseSigma, PoseTrack, TrackOptions, Tracking,
+    fit_joint, stitch_detached_groups, track_take,
 };
 
 /// How a take is annotated.
@@ -191,11 +191,14 @@ fn fit_on(
     let centroid = centroid_m(link.link_from_marker.values());
     let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
     let relative = relative_poses(tracking, parent, &link.poses);
+    let sigmas = relative_sigmas(tracking, parent, child);
     Ok(
-        fit_relative(&relative, centroid, &times_ns, options)?.map(|(frames, fit)| Candidate {
-            parent,
-            frames,
-            fit,
+        fit_relative(&relative, &sigmas, centroid, &times_ns, options)?.map(|(frames, fit)| {
+            Candidate {
+                parent,
+                frames,
+                fit,
+            }
         }),
     )
 }
@@ -203,11 +206,46 @@ fn fit_on(
 /// Least poses of a relative track for a joint fit.
 pub(crate) const MIN_FIT_FRAMES: usize = 10;
 
+/// The 1σ of each frame set's `parent_from_child`: each pose's [`PoseSigma`] per pixel times
+/// its corner noise, the larger of the frame's reprojection RMS and the link's median (a pose
+/// fitted to a few corners can reproduce them better than they were measured), the parent's
+/// and the child's combined. The still base's averaged pose adds nothing. `None` where a pose
+/// or its sigma is missing.
+pub(crate) fn relative_sigmas(
+    tracking: &Tracking,
+    parent: usize,
+    child: usize,
+) -> Vec<Option<PoseSigma>> {
+    let of = |link: &crate::LinkTracking| -> Vec<Option<PoseSigma>> {
+        let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
+        rms.sort_by(f64::total_cmp);
+        let median = rms.get(rms.len() / 2).copied().unwrap_or(0.0);
+        (0..tracking.frames.len())
+            .map(|f| {
+                let sigma = link.sigma_per_px.get(f).copied().flatten()?;
+                let rms = link.rms_px.get(f).copied().flatten()?;
+                Some(sigma.scaled(rms.max(median)))
+            })
+            .collect()
+    };
+    let child_sigmas = of(&tracking.links[child]);
+    if parent == 0 {
+        return child_sigmas;
+    }
+    of(&tracking.links[parent])
+        .into_iter()
+        .zip(child_sigmas)
+        .map(|(p, c)| Some(p?.combined(c?)))
+        .collect()
+}
+
 /// The joint fit to a relative track (`parent_from_child` per frame set; `None` with fewer than
 /// [`MIN_FIT_FRAMES`] poses), with the frame set of each sample; the anchor is the axis point
-/// nearest `centroid` (in the child frame).
+/// nearest `centroid` (in the child frame). `sigmas` (per frame set, as
+/// [`relative_sigmas`]; may be empty) go with the track where every pose has one.
 pub(crate) fn fit_relative(
     relative: &[Option<Isometry3<f64>>],
+    sigmas: &[Option<PoseSigma>],
     centroid: Point3<f64>,
     times_ns: &[u64],
     options: &FitOptions,
@@ -226,7 +264,14 @@ pub(crate) fn fit_relative(
         .iter()
         .map(|&f| i64::try_from(times_ns[f]).unwrap_or(i64::MAX))
         .collect();
-    let track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
+    let mut track = PoseTrack::from_poses(&poses)?.with_timestamps_ns(times)?;
+    let frame_sigmas: Option<Vec<PoseSigma>> = frames
+        .iter()
+        .map(|&f| sigmas.get(f).copied().flatten())
+        .collect();
+    if let Some(frame_sigmas) = frame_sigmas {
+        track = track.with_pose_sigmas(frame_sigmas)?;
+    }
     let fit = fit_joint(
         &track,
         &FitOptions {
@@ -443,6 +488,7 @@ pub fn annotate_take(
             },
             states,
             inlier,
+            zero_frame: c.frames.get(fit.zero_sample).copied(),
             state_sigma: fit.state_sigma,
             observed_range: fit.observed_range,
             residual_rms_mm: fit.residual_rms_mm,
@@ -556,6 +602,7 @@ mod tests {
             kind,
             axis: None,
             states: Vec::new(),
+            zero_sample: 0,
             observed_range: [0.0, 0.0],
             state_sigma: 0.0,
             residual_rms_mm,

@@ -151,6 +151,10 @@ fn merge(
                 p.isometry() * group_from_link,
             ));
             link.rms_px[f] = group.rms_px[f];
+            // The group origin's: the link pose is the group's moved by a fixed offset.
+            if let Some(slot) = link.sigma_per_px.get_mut(f) {
+                *slot = group.sigma_per_px.get(f).copied().flatten();
+            }
         }
     }
     link.frames_seen = link.poses.iter().flatten().count();
@@ -379,7 +383,7 @@ fn stitch_link(
         });
     }
     for piece in &mut pieces {
-        piece.fit = fit_relative(&piece.relative, piece.centroid, &times_ns, options)?;
+        piece.fit = fit_relative(&piece.relative, &[], piece.centroid, &times_ns, options)?;
     }
     // The model: of the groups whose tracks show the motion, the one through whose joint the
     // most other groups can be placed consistently; then the one that moves most. (A group
@@ -469,6 +473,7 @@ fn stitch_link(
         link_tracking.link_from_marker.clear();
         link_tracking.poses = vec![None; times_s.len()];
         link_tracking.rms_px = vec![None; times_s.len()];
+        link_tracking.sigma_per_px = vec![None; times_s.len()];
         merge(link_tracking, &group, &Isometry3::identity());
         Isometry3::identity()
     };
@@ -509,7 +514,7 @@ fn stitch_link(
     // placements were wrong after all, and the link goes back to its own markers.
     let stitched = relative_poses(tracking, 0, &tracking.links[link].poses);
     let centroid = centroid_m(tracking.links[link].link_from_marker.values());
-    let refit = fit_relative(&stitched, centroid, &times_ns, options)?;
+    let refit = fit_relative(&stitched, &[], centroid, &times_ns, options)?;
     if let Some((_, fit)) = refit
         && fit.kind != kind
     {
@@ -599,6 +604,7 @@ mod tests {
             |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, marker: u32| LinkTracking {
                 name: name.into(),
                 rms_px: poses.iter().map(|p| p.map(|_| 0.3)).collect(),
+                sigma_per_px: Vec::new(),
                 frames_seen: poses.iter().flatten().count(),
                 poses,
                 link_from_marker: BTreeMap::from([(marker, Transform::identity())]),
@@ -612,6 +618,7 @@ mod tests {
             views: inner.iter().flatten().count(),
             group_from_marker: BTreeMap::from([(31, Transform::identity())]),
             rms_px: inner.iter().map(|p| p.map(|_| 0.3)).collect(),
+            sigma_per_px: Vec::new(),
             poses: inner,
             unplaced_because: None,
         });

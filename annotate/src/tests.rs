@@ -30,6 +30,24 @@ fn smoothstep(x: f64) -> f64 {
     x * x * (3.0 - 2.0 * x)
 }
 
+/// A door's pose at state `q` about `axis` through `anchor` (its markers' centroid at `p0`
+/// when closed), with Gaussian noise of `sigma_p_m` and `sigma_r_rad` per component.
+fn noisy_door_pose(
+    rng: &mut ChaCha8Rng,
+    (axis, anchor, p0): (&Unit<Vector3<f64>>, Vector3<f64>, Vector3<f64>),
+    q: f64,
+    sigma_p_m: f64,
+    sigma_r_rad: f64,
+) -> Transform<ParentLink, ChildLink> {
+    let rot = UnitQuaternion::from_axis_angle(axis, q);
+    let dp = Vector3::new(gauss(rng), gauss(rng), gauss(rng)) * sigma_p_m;
+    let dr = Vector3::new(gauss(rng), gauss(rng), gauss(rng)) * sigma_r_rad;
+    Transform::from_parts(
+        anchor + rot * (p0 - anchor) + dp,
+        UnitQuaternion::from_scaled_axis(dr) * rot,
+    )
+}
+
 /// A simulated demonstration and what it should give.
 struct Sim {
     track: PoseTrack,
@@ -599,13 +617,13 @@ impl DoorOpenedOnce {
                 } else {
                     (0.0, false)
                 };
-                let rot = UnitQuaternion::from_axis_angle(&self.axis, f * self.open_rad);
                 let (sigma_p, sigma_r) = if moving { self.moving } else { self.still };
-                let dp = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_p;
-                let dr = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * sigma_r;
-                Transform::<ParentLink, ChildLink>::from_parts(
-                    self.anchor + rot * (self.p0 - self.anchor) + dp,
-                    UnitQuaternion::from_scaled_axis(dr) * rot,
+                noisy_door_pose(
+                    &mut rng,
+                    (&self.axis, self.anchor, self.p0),
+                    f * self.open_rad,
+                    sigma_p,
+                    sigma_r,
                 )
             })
             .collect();
@@ -673,4 +691,176 @@ fn a_door_moved_in_under_a_seventh_of_the_take_passes_the_minimum_motion_gate() 
         "range {:.2}°",
         span.to_degrees()
     );
+}
+
+/// A lid first seen mid-swing, through the demonstrator's fingers: its first three views are
+/// turned 1.5° too far about the hinge (fingers over a marker's border; the virtual lab's
+/// laptop-0016, box-0019 and trash_can-0029) and their pose sigmas say they were measured
+/// five times worse. Zeroed at the first inlier, every state is off by 1.5°; zeroed at the
+/// first view measured as well as the median, they are right.
+#[test]
+fn a_first_view_measured_poorly_is_not_the_states_zero() {
+    use crate::PoseSigma;
+    let axis = Unit::new_normalize(Vector3::new(1.0, 0.02, -0.03));
+    let anchor = Vector3::new(0.1, -0.05, 1.5);
+    let p0 = anchor + Vector3::new(0.0, -0.05, 0.25);
+    let mut rng = ChaCha8Rng::seed_from_u64(16);
+    let n = 90;
+    // Seen from 10° open, opening to 80°, held, closing to 10°.
+    let truth: Vec<f64> = (0..n)
+        .map(|i| {
+            let f = if i < 30 {
+                smoothstep(i as f64 / 30.0 + 0.2)
+            } else if i < 60 {
+                1.0
+            } else {
+                1.0 - smoothstep((i - 60) as f64 / 30.0)
+            };
+            (10.0 + 70.0 * f).to_radians()
+        })
+        .collect();
+    let bias = 1.5_f64.to_radians();
+    let poses: Vec<_> = truth
+        .iter()
+        .enumerate()
+        .map(|(i, &q)| {
+            let q = q + if i < 3 { bias } else { 0.0 };
+            noisy_door_pose(
+                &mut rng,
+                (&axis, anchor, p0),
+                q,
+                0.0002,
+                0.05_f64.to_radians(),
+            )
+        })
+        .collect();
+    let sigmas: Vec<PoseSigma> = (0..n)
+        .map(|i| {
+            let worse = if i < 3 {
+                5.0
+            } else {
+                1.0 + 0.01 * (i % 7) as f64
+            };
+            PoseSigma {
+                rotation_rad: 0.1_f64.to_radians() * worse,
+                translation_m: 0.0003 * worse,
+            }
+        })
+        .collect();
+    let track = PoseTrack::from_poses(&poses).unwrap();
+    // Mean |state error| relative to the truth at the fit's zero sample, degrees.
+    let state_error_deg = |fit: &JointFit| {
+        let z = fit.zero_sample;
+        let sign = if fit.states[n - 31] > 0.0 { 1.0 } else { -1.0 };
+        (3..n)
+            .map(|i| (fit.states[i] - sign * (truth[i] - truth[z])).abs())
+            .sum::<f64>()
+            .to_degrees()
+            / (n - 3) as f64
+    };
+    let plain = fit_joint(&track, &FitOptions::default()).unwrap();
+    assert_eq!(plain.kind, JointKind::Revolute);
+    assert_eq!(plain.zero_sample, 0);
+    let plain_deg = state_error_deg(&plain);
+    assert!(plain_deg > 1.2, "{plain_deg:.3}°");
+    let measured = fit_joint(
+        &track.with_pose_sigmas(sigmas).unwrap(),
+        &FitOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(measured.kind, JointKind::Revolute);
+    assert_eq!(measured.zero_sample, 3);
+    let measured_deg = state_error_deg(&measured);
+    assert!(measured_deg < 0.1, "{measured_deg:.3}°");
+}
+
+/// Pose sigmas must be one per sample, finite and non-negative.
+#[test]
+fn pose_sigmas_that_do_not_fit_the_track_are_errors() {
+    use crate::PoseSigma;
+    let poses = vec![Transform::<ParentLink, ChildLink>::identity(); 3];
+    let good = PoseSigma {
+        rotation_rad: 0.001,
+        translation_m: 0.0001,
+    };
+    let track = PoseTrack::from_poses(&poses).unwrap();
+    assert!(track.clone().with_pose_sigmas(vec![good; 2]).is_err());
+    let mut bad = vec![good; 3];
+    bad[1].rotation_rad = f64::NAN;
+    let e = track.clone().with_pose_sigmas(bad).unwrap_err().to_string();
+    assert!(e.contains("pose sigma 1"), "{e}");
+    assert!(track.with_pose_sigmas(vec![good; 3]).is_ok());
+}
+
+/// A door still for 100 samples, 60 of them seen only through one far, small marker whose
+/// pose sigmas say it was measured 25 times worse and whose states scatter by 1.5°, then
+/// opened: its first operation is the opening, not the scatter (the virtual lab's
+/// storage_furniture-0042 right door, whose spurious first operation put it first in the
+/// order).
+#[test]
+fn poorly_measured_samples_do_not_start_an_operation() {
+    use crate::PoseSigma;
+    let axis = Unit::new_normalize(Vector3::new(0.01, -1.0, 0.02));
+    let anchor = Vector3::new(0.3, 0.1, 2.6);
+    let p0 = anchor + Vector3::new(-0.35, 0.0, -0.02);
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    let n = 160;
+    let poor = |i: usize| (20..80).contains(&i);
+    let truth: Vec<f64> = (0..n)
+        .map(|i| {
+            if i < 100 {
+                0.0
+            } else {
+                smoothstep((i - 100) as f64 / 30.0) * 1.4
+            }
+        })
+        .collect();
+    let poses: Vec<_> = truth
+        .iter()
+        .enumerate()
+        .map(|(i, &q)| {
+            // The poor views scatter about the hinge, where the fit's residuals cannot see it.
+            let q = if poor(i) {
+                q + 1.5_f64.to_radians() * gauss(&mut rng)
+            } else {
+                q
+            };
+            noisy_door_pose(
+                &mut rng,
+                (&axis, anchor, p0),
+                q,
+                0.0002,
+                0.1_f64.to_radians(),
+            )
+        })
+        .collect();
+    let sigmas: Vec<PoseSigma> = (0..n)
+        .map(|i| {
+            let worse = if poor(i) { 25.0 } else { 1.0 };
+            PoseSigma {
+                rotation_rad: 0.1_f64.to_radians() * worse,
+                translation_m: 0.0002 * worse,
+            }
+        })
+        .collect();
+    let times: Vec<i64> = (0..n as i64).map(|i| i * 66_666_667).collect();
+    let track = PoseTrack::from_poses(&poses)
+        .unwrap()
+        .with_timestamps_ns(times)
+        .unwrap();
+    let plain = fit_joint(&track, &FitOptions::default()).unwrap();
+    assert_eq!(plain.kind, JointKind::Revolute);
+    let plain_onset = plain.operations[0].onset_sample;
+    assert!(
+        plain_onset < 80,
+        "without sigmas the scatter starts it: {plain_onset}"
+    );
+    let measured = fit_joint(
+        &track.with_pose_sigmas(sigmas).unwrap(),
+        &FitOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(measured.kind, JointKind::Revolute);
+    let onset = measured.operations[0].onset_sample;
+    assert!((100..=104).contains(&onset), "onset {onset}");
 }

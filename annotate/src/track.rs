@@ -3,7 +3,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Point3, UnitQuaternion};
 use pokenet_geom::Transform;
 
-use crate::AnnotateError;
+use crate::{AnnotateError, PoseSigma};
 
 /// Frame marker: the parent link of a joint (the base, or the link the moving part rides on).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -23,6 +23,7 @@ pub struct PoseTrack {
     timestamps_ns: Option<Vec<i64>>,
     positions_m: Vec<Point3<f64>>,
     rotations: Option<Vec<UnitQuaternion<f64>>>,
+    pose_sigmas: Option<Vec<PoseSigma>>,
 }
 
 /// Column names of the file layouts, for error messages.
@@ -48,6 +49,7 @@ impl PoseTrack {
             timestamps_ns: None,
             positions_m,
             rotations: None,
+            pose_sigmas: None,
         })
     }
 
@@ -66,7 +68,33 @@ impl PoseTrack {
                 .map(|t| Point3::from(t.translation_m()))
                 .collect(),
             rotations: Some(poses.iter().map(Transform::rotation).collect()),
+            pose_sigmas: None,
         })
+    }
+
+    /// Attaches each sample's 1σ (rotation radians, translation metres), as the tracker
+    /// measured it. The fit puts the states' zero on a well-measured sample; see
+    /// [`crate::JointFit::zero_sample`].
+    pub fn with_pose_sigmas(mut self, sigmas: Vec<PoseSigma>) -> Result<Self, AnnotateError> {
+        if sigmas.len() != self.len() {
+            return Err(AnnotateError::InvalidTrack(format!(
+                "{} pose sigmas for {} samples",
+                sigmas.len(),
+                self.len()
+            )));
+        }
+        if let Some(i) = sigmas.iter().position(|s| {
+            !(s.rotation_rad.is_finite() && s.translation_m.is_finite())
+                || s.rotation_rad < 0.0
+                || s.translation_m < 0.0
+        }) {
+            return Err(AnnotateError::InvalidTrack(format!(
+                "pose sigma {i} is not a finite non-negative value: {:?}",
+                sigmas[i]
+            )));
+        }
+        self.pose_sigmas = Some(sigmas);
+        Ok(self)
     }
 
     /// Attaches timestamps (nanoseconds, strictly increasing, one per sample).
@@ -221,6 +249,7 @@ impl PoseTrack {
             timestamps_ns: (fields == 4 || fields == 8).then_some(times),
             positions_m: positions,
             rotations: (fields >= 7).then_some(rotations),
+            pose_sigmas: None,
         })
     }
 
@@ -259,6 +288,12 @@ impl PoseTrack {
     #[must_use]
     pub fn rotations(&self) -> Option<&[UnitQuaternion<f64>]> {
         self.rotations.as_deref()
+    }
+
+    /// Each sample's 1σ, where the tracker measured them ([`PoseTrack::with_pose_sigmas`]).
+    #[must_use]
+    pub fn pose_sigmas(&self) -> Option<&[PoseSigma]> {
+        self.pose_sigmas.as_deref()
     }
 
     /// Sample `i` as `parent_from_child`, where the track has orientations.

@@ -148,6 +148,10 @@ pub struct LinkTracking {
     pub poses: Vec<Option<Transform<Camera, Link>>>,
     /// RMS reprojection error of every corner used for that frame set's pose, pixels.
     pub rms_px: Vec<Option<f64>>,
+    /// How well that frame set's corners pin its pose, per pixel of corner noise (see
+    /// [`PoseSigma`]); `None` where the link is unseen. Empty in trackings written before it.
+    #[serde(default)]
+    pub sigma_per_px: Vec<Option<PoseSigma>>,
     /// The estimated constellation: each placed marker's pose in the link (anchor-marker)
     /// frame; the anchor's is the identity.
     pub link_from_marker: BTreeMap<u32, Transform<Link, Marker>>,
@@ -180,9 +184,44 @@ pub struct DetachedGroup {
     pub poses: Vec<Option<Transform<Camera, Link>>>,
     /// RMS reprojection error of the corners used for each pose, pixels.
     pub rms_px: Vec<Option<f64>>,
+    /// How well the corners pin each pose, per pixel of corner noise (see [`PoseSigma`]).
+    #[serde(default)]
+    pub sigma_per_px: Vec<Option<PoseSigma>>,
     /// Why the pipeline could not place it on the link, once it tried.
     #[serde(default)]
     pub unplaced_because: Option<String>,
+}
+
+/// The 1σ of a tracked pose per pixel of corner noise: the normal equations of its fit over
+/// every corner it kept, inverted (`(JᵀJ)⁻¹` for the right perturbation, in the link frame).
+/// Multiplied by the corner noise (px) it is the pose's 1σ. Few corners, a small marker or a
+/// grazing view pin a pose weakly, and it is large there.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseSigma {
+    /// Rotation: the root of the summed variances about the link's three axes, radians.
+    pub rotation_rad: f64,
+    /// Translation of the link's origin: the root of its summed variances, metres.
+    pub translation_m: f64,
+}
+
+impl PoseSigma {
+    /// Root sum of squares: two independent poses composed (`a⁻¹·b`).
+    #[must_use]
+    pub fn combined(self, other: Self) -> Self {
+        Self {
+            rotation_rad: self.rotation_rad.hypot(other.rotation_rad),
+            translation_m: self.translation_m.hypot(other.translation_m),
+        }
+    }
+
+    /// Each part times `factor` (a corner noise in px gives the pose's 1σ).
+    #[must_use]
+    pub fn scaled(self, factor: f64) -> Self {
+        Self {
+            rotation_rad: self.rotation_rad * factor,
+            translation_m: self.translation_m * factor,
+        }
+    }
 }
 
 /// What [`check_recording`] found.
@@ -588,13 +627,35 @@ fn refine(x0: &Isometry3<f64>, terms: &[Term], active: &[bool]) -> Isometry3<f64
     x
 }
 
-/// A robust pose fit: the pose, which terms it kept, and the RMS over their corners.
+/// A robust pose fit: the pose, which terms it kept, the RMS over their corners and how well
+/// they pin the pose.
 #[derive(Debug, Clone)]
 struct Fit {
     x: Isometry3<f64>,
     kept: Vec<bool>,
     rms_px: f64,
+    sigma_per_px: Option<PoseSigma>,
     rejected: usize,
+}
+
+/// [`PoseSigma`] of the pose `x` from the active terms; `None` where they do not pin it.
+fn pose_sigma_per_px(x: &Isometry3<f64>, terms: &[Term], active: &[bool]) -> Option<PoseSigma> {
+    let mut jtj = Matrix6::zeros();
+    let mut jtr = Vector6::zeros();
+    for (t, _) in terms.iter().zip(active).filter(|(_, a)| **a) {
+        t.accumulate(x, &mut jtj, &mut jtr);
+    }
+    let covariance = jtj.cholesky()?.inverse();
+    let part = |i: usize| {
+        (covariance[(i, i)] + covariance[(i + 1, i + 1)] + covariance[(i + 2, i + 2)])
+            .max(0.0)
+            .sqrt()
+    };
+    let sigma = PoseSigma {
+        rotation_rad: part(0),
+        translation_m: part(3),
+    };
+    (sigma.rotation_rad.is_finite() && sigma.translation_m.is_finite()).then_some(sigma)
 }
 
 /// Refines from `x0`, then drops the worst term while its RMS exceeds `max_px` and refits.
@@ -626,10 +687,12 @@ fn robust_fit(x0: &Isometry3<f64>, terms: &[Term], max_px: f64) -> Option<Fit> {
         .filter(|(_, a)| **a)
         .fold((0.0, 0usize), |(s, n), (t, _)| (s + t.cost(&x), n + 4));
     let rms_px = (sum / n.max(1) as f64).sqrt();
+    let sigma_per_px = pose_sigma_per_px(&x, terms, &active);
     rms_px.is_finite().then_some(Fit {
         x,
         kept: active,
         rms_px,
+        sigma_per_px,
         rejected,
     })
 }
@@ -789,6 +852,7 @@ struct LinkInput<'a> {
 struct LinkResult {
     rig_from_link: Vec<Option<Isometry3<f64>>>,
     rms_px: Vec<Option<f64>>,
+    sigma_per_px: Vec<Option<PoseSigma>>,
     link_from_marker: BTreeMap<u32, Isometry3<f64>>,
     flips_corrected: usize,
     markers_rejected: usize,
@@ -803,6 +867,7 @@ struct DetachedResult {
     group_from_marker: BTreeMap<u32, Isometry3<f64>>,
     rig_from_group: Vec<Option<Isometry3<f64>>>,
     rms_px: Vec<Option<f64>>,
+    sigma_per_px: Vec<Option<PoseSigma>>,
 }
 
 /// Consensus of candidate relative poses: per co-observation a few candidates with their
@@ -1361,6 +1426,13 @@ impl Tracked {
     fn poses(&self) -> Vec<Option<Isometry3<f64>>> {
         self.fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect()
     }
+
+    fn sigmas_per_px(&self) -> Vec<Option<PoseSigma>> {
+        self.fits
+            .iter()
+            .map(|f| f.as_ref().and_then(|f| f.sigma_per_px))
+            .collect()
+    }
 }
 
 /// Tracks one constellation: a pass without motion compensation, then [`ROUNDS`] of
@@ -1412,6 +1484,7 @@ fn track_link(input: &LinkInput<'_>) -> LinkResult {
         return LinkResult {
             rig_from_link: vec![None; n],
             rms_px: vec![None; n],
+            sigma_per_px: vec![None; n],
             link_from_marker: BTreeMap::new(),
             flips_corrected: 0,
             markers_rejected: 0,
@@ -1437,6 +1510,7 @@ fn track_link(input: &LinkInput<'_>) -> LinkResult {
                     .iter()
                     .map(|f| f.as_ref().map(|f| f.rms_px))
                     .collect(),
+                sigma_per_px: tracked.sigmas_per_px(),
                 views: g.views,
                 group_from_marker: placed,
                 rig_from_group: poses,
@@ -1459,6 +1533,7 @@ fn track_link(input: &LinkInput<'_>) -> LinkResult {
             .iter()
             .map(|f| f.as_ref().map(|f| f.rms_px))
             .collect(),
+        sigma_per_px: tracked.sigmas_per_px(),
         link_from_marker: constellation,
         flips_corrected: tracked.flips,
         markers_rejected: tracked.rejected,
@@ -1824,6 +1899,7 @@ pub fn track_take(
             name: link.name.clone(),
             poses,
             rms_px: result.rms_px,
+            sigma_per_px: result.sigma_per_px,
             link_from_marker: result
                 .link_from_marker
                 .iter()
@@ -1849,6 +1925,7 @@ pub fn track_take(
                         .map(|x| x.map(|x| Transform::from_isometry(reference_from_rig * x)))
                         .collect(),
                     rms_px: g.rms_px.clone(),
+                    sigma_per_px: g.sigma_per_px.clone(),
                     unplaced_because: None,
                 })
                 .collect(),
@@ -2083,6 +2160,85 @@ mod tests {
         let (angle, dist) = pose_distance(&fit.x, &truth);
         assert!(angle < 1e-8 && dist < 1e-8, "{angle} rad, {dist} m");
         assert!(fit.rms_px < 1e-6);
+    }
+
+    /// The pose sigma per pixel is what it claims: with 0.3 px of corner noise, refits scatter
+    /// by 0.3 × it (within a fifth, over 300 noisy views of two markers), and one marker alone
+    /// pins the pose worse than two.
+    #[test]
+    fn pose_sigma_per_px_matches_the_scatter_of_noisy_refits() {
+        use rand::SeedableRng;
+        let k = camera();
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.1, -0.05, 1.5),
+            UnitQuaternion::from_euler_angles(0.3, -0.4, 0.2),
+        );
+        let rights = [
+            Isometry3::identity(),
+            Isometry3::from_parts(
+                Translation3::new(0.2, 0.0, 0.05),
+                UnitQuaternion::from_euler_angles(0.0, 0.5, 0.0),
+            ),
+        ];
+        let points_m = marker_corners_m(0.05);
+        let exact: Vec<Term> = rights
+            .iter()
+            .map(|right| Term {
+                intrinsics: k,
+                left: Isometry3::identity(),
+                right: *right,
+                points_m,
+                pixels_px: points_m.map(|p| k.project(&(truth * right * p)).unwrap()),
+            })
+            .collect();
+        let sigma = pose_sigma_per_px(&truth, &exact, &[true, true]).unwrap();
+        let one = pose_sigma_per_px(&truth, &exact, &[true, false]).unwrap();
+        assert!(
+            one.rotation_rad > 1.5 * sigma.rotation_rad,
+            "{one:?} vs {sigma:?}"
+        );
+        assert!(
+            one.translation_m > 1.5 * sigma.translation_m,
+            "{one:?} vs {sigma:?}"
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut gauss = || {
+            let u1: f64 = rand::Rng::random::<f64>(&mut rng).max(1e-300);
+            let u2: f64 = rand::Rng::random(&mut rng);
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        };
+        let noise_px = 0.3;
+        let (mut rot2, mut trans2) = (0.0, 0.0);
+        let runs = 300;
+        for _ in 0..runs {
+            let noisy: Vec<Term> = exact
+                .iter()
+                .map(|t| {
+                    let mut t = *t;
+                    for p in &mut t.pixels_px {
+                        p.x += noise_px * gauss();
+                        p.y += noise_px * gauss();
+                    }
+                    t
+                })
+                .collect();
+            let x = refine(&truth, &noisy, &[true, true]);
+            let delta = truth.inverse() * x;
+            rot2 += delta.rotation.scaled_axis().norm_squared();
+            trans2 += delta.translation.vector.norm_squared();
+        }
+        let rot = (rot2 / f64::from(runs)).sqrt();
+        let trans = (trans2 / f64::from(runs)).sqrt();
+        let ratio_rot = rot / (noise_px * sigma.rotation_rad);
+        let ratio_trans = trans / (noise_px * sigma.translation_m);
+        assert!(
+            (ratio_rot - 1.0).abs() < 0.2,
+            "rotation scatter / sigma {ratio_rot:.3}"
+        );
+        assert!(
+            (ratio_trans - 1.0).abs() < 0.2,
+            "translation scatter / sigma {ratio_trans:.3}"
+        );
     }
 
     #[test]

@@ -165,6 +165,7 @@ mod tests {
                 anchor_sigma_mm: 1.0,
                 state_unit: "rad".into(),
                 inlier: vec![true; n],
+                zero_frame: Some(0),
                 states,
                 state_sigma: 0.01,
                 observed_range: [0.0, 1.0],

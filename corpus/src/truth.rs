@@ -82,6 +82,7 @@ pub fn labels_from_truth(truth: &GroundTruth, depth_stream: &str) -> Result<Labe
                 }
                 .into(),
                 inlier: vec![true; ts.len()],
+                zero_frame: Some(0),
                 states,
                 state_sigma: 0.0,
                 observed_range: [lo, hi],
