@@ -73,8 +73,9 @@ impl PoseTrack {
     }
 
     /// Attaches each sample's 1σ (rotation radians, translation metres), as the tracker
-    /// measured it. The fit puts the states' zero on a well-measured sample; see
-    /// [`crate::JointFit::zero_sample`].
+    /// measured it. The fit puts the states' zero on a well-measured sample (see
+    /// [`crate::JointFit::zero_sample`]), and a poorly measured one needs a larger move to
+    /// start an operation.
     pub fn with_pose_sigmas(mut self, sigmas: Vec<PoseSigma>) -> Result<Self, AnnotateError> {
         if sigmas.len() != self.len() {
             return Err(AnnotateError::InvalidTrack(format!(
