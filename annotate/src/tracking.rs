@@ -628,7 +628,7 @@ fn refine(x0: &Isometry3<f64>, terms: &[Term], active: &[bool]) -> Isometry3<f64
 }
 
 /// A robust pose fit: the pose, which terms it kept, the RMS over their corners and how well
-/// they pin the pose.
+/// they pin the pose (set for the fit a frame set keeps).
 #[derive(Debug, Clone)]
 struct Fit {
     x: Isometry3<f64>,
@@ -687,12 +687,11 @@ fn robust_fit(x0: &Isometry3<f64>, terms: &[Term], max_px: f64) -> Option<Fit> {
         .filter(|(_, a)| **a)
         .fold((0.0, 0usize), |(s, n), (t, _)| (s + t.cost(&x), n + 4));
     let rms_px = (sum / n.max(1) as f64).sqrt();
-    let sigma_per_px = pose_sigma_per_px(&x, terms, &active);
     rms_px.is_finite().then_some(Fit {
         x,
         kept: active,
         rms_px,
-        sigma_per_px,
+        sigma_per_px: None,
         rejected,
     })
 }
@@ -1260,6 +1259,10 @@ fn pose_pass(
                     }
                 }
             }
+        }
+        // Only the fit kept needs its sigma.
+        if let Some(fit) = &mut chosen {
+            fit.sigma_per_px = pose_sigma_per_px(&fit.x, &terms, &fit.kept);
         }
         fits.push(chosen);
     }
