@@ -508,7 +508,8 @@ fn rms(f: &Fitted, samples: &[Sample], rotation: bool) -> f64 {
     v
 }
 
-fn median(values: &mut [f64]) -> f64 {
+/// The element at half the length of the sorted values (the upper median); 0 for none.
+pub(crate) fn median(values: &mut [f64]) -> f64 {
     if values.is_empty() {
         return 0.0;
     }
@@ -1174,8 +1175,7 @@ fn finish(
                 .filter(|&i| fit.inliers[i])
                 .map(|i| sigmas[i])
                 .collect();
-            typical.sort_by(f64::total_cmp);
-            let median = typical.get(typical.len() / 2).copied().unwrap_or(0.0);
+            let median = median(&mut typical);
             sigmas
                 .iter()
                 .map(|s| {
@@ -1331,8 +1331,7 @@ fn well_measured_zero(track: &PoseTrack, kind: JointKind, inliers: &[bool]) -> O
     if values.is_empty() {
         return None;
     }
-    values.sort_by(f64::total_cmp);
-    let median = values[values.len() / 2];
+    let median = median(&mut values);
     (0..inliers.len()).find(|&i| inliers[i] && of(i) <= median)
 }
 

@@ -218,8 +218,7 @@ pub(crate) fn relative_sigmas(
 ) -> Vec<Option<PoseSigma>> {
     let of = |link: &crate::LinkTracking| -> Vec<Option<PoseSigma>> {
         let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
-        rms.sort_by(f64::total_cmp);
-        let median = rms.get(rms.len() / 2).copied().unwrap_or(0.0);
+        let median = crate::fit::median(&mut rms);
         (0..tracking.frames.len())
             .map(|f| {
                 let sigma = link.sigma_per_px.get(f).copied().flatten()?;
