@@ -10,14 +10,20 @@
 //! ([`MAIN_CLEAR_MOTION`] times the least motion), then a group that turns by 10° or more (a
 //! slide cannot turn it), then the one that moves most. Every other group's track is a rigid offset of
 //! it, `base_from_group(t) = J(θ(t)) · base_from_dominant(0) · dominant_from_group`, where `J`
-//! is the joint's motion. The group's own states relative to its first sighting, `φ`, come
-//! from its poses alone (its rotation about the axis, or its travel along it); only their
-//! offset to `θ` is unknown, and continuity gives it: where one group's sightings end and the
-//! other's begin within [`MAX_HAND_OVER_GAP_S`], both states are extrapolated linearly to the
-//! middle instant, and where both are seen at once they are compared directly; the median of
-//! these offsets is used. Then `dominant_from_group` is the mean over the group's frames of
-//! `(J(φ + c) · base_from_dominant(0))⁻¹ · base_from_group`, which must agree from frame to
-//! frame (within [`MAX_SPREAD_DEG`] and [`MAX_SPREAD_MM`] RMS) or the group is left out. An
+//! is the joint's motion. The group's own states relative to its first kept sighting, `φ`,
+//! come from its poses alone (its rotation about the axis, or its travel along it); only
+//! their offset to `θ` is unknown, and continuity gives it. Where one group's sightings end
+//! and the other's begin within [`MAX_HAND_OVER_GAP_S`], one polynomial in time (degree 0 to
+//! 3, chosen by `AICc`) runs through both sides' states with the offset as one more unknown, so
+//! a door that speeds up across the gap is followed rather than cut by straight lines; where
+//! both are seen at once they are compared directly. These estimates are combined by their
+//! weighted median, weighted by inverse variance (the gap's leverage times the samples'
+//! noise). Only samples the fits keep hand over: the dominant group's inliers, and the
+//! group's own fit's inliers where that fit moves (a view seen at a grazing angle as a group
+//! leaves sight can be far off); where that leaves no hand-over, all samples do. Then
+//! `dominant_from_group` is the mean over the group's kept frames of
+//! `(J(φ + c) · base_from_dominant(0))⁻¹ · base_from_group`, which must agree over all its
+//! frames (within [`MAX_SPREAD_DEG`] and [`MAX_SPREAD_MM`] RMS) or the group is left out. An
 //! error in the offset only shifts the group's states; the axis and anchor come from the
 //! dominant group's fit, and the final fit over the stitched track checks them again. Where
 //! that fit chooses another joint type than the dominant group's, the placements were wrong
@@ -27,7 +33,7 @@
 //! The base stands still in front of still cameras: its groups are placed from their
 //! averaged poses.
 
-use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, DVector, Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 use pokenet_geom::Transform;
 use pokenet_geom::frame::{Camera, Link, Marker};
 
@@ -47,8 +53,10 @@ const STRONG_TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// The link's own markers keep the joint model when their track moves at least this many
 /// times the least motion of a joint.
 pub const MAIN_CLEAR_MOTION: f64 = 3.0;
-/// Samples on each side of a hand-over that extrapolate its states, at most.
-const SIDE_SAMPLES: usize = 4;
+/// Samples on each side of a hand-over that tie its states, at most.
+const SIDE_SAMPLES: usize = 6;
+/// Highest degree of the polynomial in time through a hand-over's samples.
+const MAX_HAND_OVER_DEGREE: usize = 3;
 /// How far back from a hand-over those samples may lie, seconds.
 const SIDE_S: f64 = 0.4;
 /// Least frame sets of a group's track for it to be placed at all.
@@ -205,28 +213,98 @@ fn relative_state(
     }
 }
 
-/// The value at `t` of the least-squares line through `(t, v)` samples (their value for one).
-fn extrapolate(samples: &[(f64, f64)], t: f64) -> Option<f64> {
-    let n = samples.len() as f64;
-    if samples.is_empty() {
-        return None;
-    }
-    let mt = samples.iter().map(|s| s.0).sum::<f64>() / n;
-    let mv = samples.iter().map(|s| s.1).sum::<f64>() / n;
-    let stt: f64 = samples.iter().map(|s| (s.0 - mt).powi(2)).sum();
-    let stv: f64 = samples.iter().map(|s| (s.0 - mt) * (s.1 - mv)).sum();
-    let slope = if stt > 1e-12 { stv / stt } else { 0.0 };
-    Some(mv + slope * (t - mt))
+/// One hand-over's estimate of the state offset `c` ([`hand_over_offset`]).
+#[derive(Debug, Clone, Copy)]
+struct HandOver {
+    /// The offset, rad or m.
+    c: f64,
+    /// Its variance per unit of sample variance, `(AᵀA)⁻¹` at `c`: how well the hand-over's
+    /// timing (its gap, its samples on either side) pins the offset.
+    leverage: f64,
+    /// The fit's residual sum of squares and degrees of freedom, for the samples' noise.
+    rss: f64,
+    dof: usize,
 }
 
-/// The offset `c` with `θ ≈ φ + c` from hand-overs between the two state series and from
-/// frame sets where both are known; `None` where nothing ties them.
-fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> Option<f64> {
-    let mut estimates: Vec<f64> = theta
+/// The offset `c` with `θ ≈ φ + c` across one hand-over: one polynomial in time through both
+/// sides' samples, `θ(t) = p(t)` before and `φ(t) + c = p(t)` after (or the other way round),
+/// fitted by least squares together with `c`. Its degree (0 to [`MAX_HAND_OVER_DEGREE`]) is
+/// the one with the least `AICc`, so a door that speeds up across the gap is followed by a cubic
+/// where its samples are precise and by a line where they scatter. `before` holds the series
+/// seen up to the hand-over, `after` the other, `before_is_theta` whether the first is θ's.
+fn hand_over_offset(
+    before: &[(f64, f64)],
+    after: &[(f64, f64)],
+    before_is_theta: bool,
+    mid_s: f64,
+) -> Option<HandOver> {
+    if before.is_empty() || after.is_empty() {
+        return None;
+    }
+    // Samples (time, value, whether of the later series).
+    let samples: Vec<(f64, f64, bool)> = before
         .iter()
-        .zip(phi)
-        .filter_map(|(a, b)| Some((*a)? - (*b)?))
+        .map(|&(t, v)| (t, v, false))
+        .chain(after.iter().map(|&(t, v)| (t, v, true)))
         .collect();
+    let n = samples.len();
+    // The best degree by `AICc`, and the fit of the highest degree up to 1 for too few samples
+    // to score any.
+    let mut best: Option<(f64, HandOver)> = None;
+    let mut fallback: Option<HandOver> = None;
+    for degree in 0..=MAX_HAND_OVER_DEGREE {
+        let k = degree + 2;
+        if n < k {
+            break;
+        }
+        // Rows: the powers of the scaled time, then −1 for samples of the later series, whose
+        // value plus `d` is the polynomial (so `d` is the earlier series minus the later).
+        let a = DMatrix::from_fn(n, k, |i, j| {
+            let (t, _, later) = samples[i];
+            if j + 1 == k {
+                if later { -1.0 } else { 0.0 }
+            } else {
+                ((t - mid_s) / SIDE_S).powi(j as i32)
+            }
+        });
+        let b = DVector::from_iterator(n, samples.iter().map(|s| s.1));
+        let Ok(x) = a.clone().svd(true, true).solve(&b, 1e-12) else {
+            continue;
+        };
+        let Some(inverse) = (a.transpose() * &a).try_inverse() else {
+            continue;
+        };
+        let rss = (&a * &x - &b).norm_squared();
+        let d = x[k - 1];
+        let estimate = HandOver {
+            c: if before_is_theta { d } else { -d },
+            leverage: inverse[(k - 1, k - 1)],
+            rss,
+            dof: n - k,
+        };
+        if degree <= 1 {
+            fallback = Some(estimate);
+        }
+        if n > k + 1 {
+            // `AICc`, with the residual floored so an exact fit does not win by −∞.
+            let (nf, kf) = (n as f64, k as f64);
+            let score = nf * (rss.max(1e-14 * nf) / nf).ln()
+                + 2.0 * kf
+                + 2.0 * kf * (kf + 1.0) / (nf - kf - 1.0);
+            if best.as_ref().is_none_or(|(s, _)| score < *s) {
+                best = Some((score, estimate));
+            }
+        }
+    }
+    best.map(|(_, e)| e).or(fallback)
+}
+
+/// The offset `c` with `θ ≈ φ + c` from hand-overs between the two state series
+/// ([`hand_over_offset`]) and from frame sets where both are known; `None` where nothing ties
+/// them. The estimates are combined by their weighted median, each weighted by its inverse
+/// variance: its fit's residual variance times its leverage, so a long gap, few samples,
+/// scattered ones or a curve the polynomial misses count less.
+fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> Option<f64> {
     // Frame sets with exactly one of the two: (frame set, whether it is θ's).
     let alone: Vec<(usize, bool)> = theta
         .iter()
@@ -261,27 +339,71 @@ fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> 
         }
         out
     };
+    let mut hand_overs = Vec::new();
     for pair in alone.windows(2) {
         let ((a, a_theta), (b, b_theta)) = (pair[0], pair[1]);
         let gap_s = times_s[b] - times_s[a];
         if a_theta == b_theta || !(gap_s > 0.0 && gap_s <= MAX_HAND_OVER_GAP_S) {
             continue;
         }
-        let mid = 0.5 * (times_s[a] + times_s[b]);
         let (before, after) = if a_theta { (theta, phi) } else { (phi, theta) };
-        let (Some(x), Some(y)) = (
-            extrapolate(&side(before, a, true), mid),
-            extrapolate(&side(after, b, false), mid),
-        ) else {
-            continue;
-        };
-        estimates.push(if a_theta { x - y } else { y - x });
+        hand_overs.extend(hand_over_offset(
+            &side(before, a, true),
+            &side(after, b, false),
+            a_theta,
+            0.5 * (times_s[a] + times_s[b]),
+        ));
     }
-    if estimates.is_empty() {
-        return None;
+    // (estimate, variance): the hand-over's own residual variance (lack of fit included: a
+    // line through a door that speeds up, a far-off view left in) times its leverage.
+    let mut estimates: Vec<(f64, Option<f64>)> = hand_overs
+        .iter()
+        .map(|h| {
+            let variance = (h.dof > 0).then(|| (h.rss / h.dof as f64).max(1e-14) * h.leverage);
+            (h.c, variance)
+        })
+        .collect();
+    let direct: Vec<f64> = theta
+        .iter()
+        .zip(phi)
+        .filter_map(|(a, b)| Some((*a)? - (*b)?))
+        .collect();
+    if !direct.is_empty() {
+        // Their median, with the variance of a median from their scatter (MAD) where there
+        // are enough of them to show one.
+        let m = direct.len();
+        let mut sorted = direct;
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[m / 2];
+        let mut deviations: Vec<f64> = sorted.iter().map(|d| (d - median).abs()).collect();
+        deviations.sort_by(f64::total_cmp);
+        let sigma = 1.4826 * deviations[m / 2];
+        let variance =
+            (m >= 3 && sigma > 0.0).then(|| sigma * sigma * std::f64::consts::FRAC_PI_2 / m as f64);
+        estimates.push((median, variance));
     }
-    estimates.sort_by(f64::total_cmp);
-    Some(estimates[estimates.len() / 2])
+    weighted_median(&mut estimates)
+}
+
+/// The weighted median of `(value, variance)` estimates, each weighted by its inverse
+/// variance; estimates without a variance count only where none has one.
+fn weighted_median(estimates: &mut [(f64, Option<f64>)]) -> Option<f64> {
+    estimates.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let weighted = estimates.iter().any(|e| e.1.is_some());
+    let weight = |e: &(f64, Option<f64>)| match (weighted, e.1) {
+        (false, _) => 1.0,
+        (true, Some(v)) => 1.0 / v.max(1e-14),
+        (true, None) => 0.0,
+    };
+    let total: f64 = estimates.iter().map(weight).sum();
+    let mut cumulative = 0.0;
+    for e in estimates.iter() {
+        cumulative += weight(e);
+        if cumulative >= 0.5 * total {
+            return Some(e.0);
+        }
+    }
+    estimates.last().map(|e| e.0)
 }
 
 /// The RMS angle (degrees) and distance (millimetres) of poses from their mean.
@@ -311,42 +433,70 @@ fn place(
         .as_ref()
         .ok_or_else(|| "the joint has no axis".to_string())?;
     let n = times_s.len();
-    // base_from_dominant at state 0, from its inlier samples.
+    // base_from_dominant at state 0 from its inlier samples; its states θ, and those of its
+    // inliers, to hand over.
     let mut at_zero = Vec::new();
     let mut theta = vec![None; n];
+    let mut theta_inliers = vec![None; n];
     for (i, &f) in frames.iter().enumerate() {
         theta[f] = Some(fit.states[i]);
         if fit.inliers[i]
             && let (Some(j), Some(p)) = (motion(fit, -fit.states[i]), dominant.relative[f])
         {
+            theta_inliers[f] = Some(fit.states[i]);
             at_zero.push(j * p);
         }
     }
     let base_from_zero =
         crate::tracking::mean_pose(&at_zero).ok_or("the moving group has no inlier samples")?;
+    // The piece's views that its own fit keeps where that fit moves (a view seen at a grazing
+    // angle as a group leaves sight can be far off, and one at either end of a hand-over
+    // would shift every state it ties); all of them where it stands still or has no fit.
+    let mut kept = vec![true; n];
+    if let Some((frames, own)) = &piece.fit
+        && own.kind != JointKind::Rigid
+    {
+        for (i, &f) in frames.iter().enumerate() {
+            kept[f] = own.inliers[i];
+        }
+    }
     let reference = piece
         .relative
         .iter()
-        .flatten()
-        .next()
-        .copied()
+        .zip(&kept)
+        .find_map(|(p, k)| p.filter(|_| *k))
         .ok_or("it is never seen with the base")?;
     let phi: Vec<Option<f64>> = piece
         .relative
         .iter()
         .map(|p| p.map(|p| relative_state(fit.kind, &axis.direction, &reference, &p)))
         .collect();
-    let c = state_offset(&theta, &phi, times_s)
+    let phi_kept: Vec<Option<f64>> = phi
+        .iter()
+        .zip(&kept)
+        .map(|(q, k)| q.filter(|_| *k))
+        .collect();
+    // The kept samples hand over where they can. Where dropping the others leaves no
+    // hand-over close enough, all samples do: a lid seen over a few degrees only can look
+    // like a slide whose inliers are its rests.
+    let c = state_offset(&theta_inliers, &phi_kept, times_s)
+        .or_else(|| state_offset(&theta, &phi, times_s))
         .ok_or("no hand-over ties its state to the moving group's")?;
+    // Placements from every view (their scatter judges the group), their mean from the kept.
     let mut placements = Vec::new();
-    for (p, q) in piece.relative.iter().zip(&phi) {
+    let mut kept_placements = Vec::new();
+    for ((p, q), k) in piece.relative.iter().zip(&phi).zip(&kept) {
         if let (Some(p), Some(q)) = (p, q)
             && let Some(j) = motion(fit, q + c)
         {
-            placements.push((j * base_from_zero).inverse() * p);
+            let x = (j * base_from_zero).inverse() * p;
+            placements.push(x);
+            if *k {
+                kept_placements.push(x);
+            }
         }
     }
-    let x = crate::tracking::mean_pose(&placements).ok_or("it has no placements")?;
+    let x = crate::tracking::mean_pose(&kept_placements).ok_or("it has no placements")?;
     let (deg, mm) = spread(&placements, &x);
     if deg > MAX_SPREAD_DEG || mm > MAX_SPREAD_MM {
         return Err(format!(
@@ -664,20 +814,11 @@ mod tests {
                 .to_degrees(),
             (placed.translation.vector - link_from_group.translation.vector).norm() * 1e3,
         );
-        assert!(angle < 1.0 && dist < 5.0, "{angle:.2}° {dist:.1} mm");
+        // The hand-over, in mid-turn, ties the states to about 0.5° (1σ) through the poses'
+        // 0.2° jitter, and the group sits 0.55 m from the hinge.
+        assert!(angle < 1.0 && dist < 10.0, "{angle:.2}° {dist:.1} mm");
         // The stitched track's joint: the hinge, from both groups' frame sets.
-        let base = *door_base(&tracking).isometry();
-        let poses: Vec<Transform<crate::ParentLink, crate::ChildLink>> = door
-            .poses
-            .iter()
-            .flatten()
-            .map(|p| Transform::from_isometry(base.inverse() * p.isometry()))
-            .collect();
-        let fit = fit_joint(
-            &PoseTrack::from_poses(&poses).unwrap(),
-            &FitOptions::default(),
-        )
-        .unwrap();
+        let fit = stitched_door_fit(&tracking);
         assert_eq!(fit.kind, JointKind::Revolute);
         let fitted = fit.axis.unwrap();
         let err = pokenet_geom::safe_acos(fitted.direction.dot(&axis).abs()).to_degrees();
@@ -690,6 +831,22 @@ mod tests {
 
     fn door_base(tracking: &Tracking) -> Transform<Camera, Link> {
         static_pose(&tracking.links[0].poses).unwrap()
+    }
+
+    /// The joint fitted to the door's stitched track relative to the still base.
+    fn stitched_door_fit(tracking: &Tracking) -> JointFit {
+        let base = *door_base(tracking).isometry();
+        let poses: Vec<Transform<crate::ParentLink, crate::ChildLink>> = tracking.links[1]
+            .poses
+            .iter()
+            .flatten()
+            .map(|p| Transform::from_isometry(base.inverse() * p.isometry()))
+            .collect();
+        fit_joint(
+            &PoseTrack::from_poses(&poses).unwrap(),
+            &FitOptions::default(),
+        )
+        .unwrap()
     }
 
     #[test]
@@ -716,7 +873,118 @@ mod tests {
     }
 
     #[test]
-    fn a_state_offset_is_handed_over_by_linear_extrapolation() {
+    fn views_far_off_where_a_group_leaves_sight_do_not_shift_its_states() {
+        // dishwasher-0015: the door's inner marker, seen at a grazing angle as it turned out
+        // of sight, gave two views far off the hinge; the hand-over extrapolated through them
+        // and every open state came out 47° short.
+        let link_from_group = inner_markers_on_the_door();
+        let (mut tracking, axis, hinge) = door_take(&link_from_group);
+        let base = *door_base(&tracking).isometry();
+        let poses = &mut tracking.links[1].detached[0].poses;
+        let last: Vec<usize> = (1..poses.len() - 1)
+            .filter(|&f| poses[f].is_some() && poses[f + 1].is_none())
+            .collect();
+        assert_eq!(last.len(), 1, "the inner group leaves sight once");
+        let off_hinge = base
+            * Isometry3::rotation_wrt_point(UnitQuaternion::from_axis_angle(&axis, -0.5), hinge)
+            * Isometry3::rotation(Vector3::new(0.0, 0.05, 0.04))
+            * base.inverse();
+        for f in [last[0] - 1, last[0]] {
+            poses[f] = poses[f].map(|p| Transform::from_isometry(off_hinge * p.isometry()));
+        }
+        let warnings = stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        let door = &tracking.links[1];
+        assert!(door.detached.is_empty(), "{warnings:?}");
+        let placed = door.link_from_marker[&31].isometry();
+        let angle = placed
+            .rotation
+            .angle_to(&link_from_group.rotation)
+            .to_degrees();
+        // Within the hand-over's own uncertainty (0.5° at 1σ in the test above, more here
+        // where the two views left out widen the gap), not the far-off views' 29°.
+        assert!(angle < 2.5, "placed {angle:.2}° off");
+        let fit = stitched_door_fit(&tracking);
+        let range = fit.observed_range[1] - fit.observed_range[0];
+        assert!((range - 1.4).abs() < 0.045, "range {range:.3} rad");
+    }
+
+    /// Smooth-step states of a turn from 0 to 1.5 rad between 1 s and 3 s, at 15 fps, with
+    /// θ seen until `end_s` and φ = θ − 0.3 from `start_s`, each jittered by `noise_rad`.
+    fn turning_hand_over(
+        end_s: f64,
+        start_s: f64,
+        noise_rad: f64,
+    ) -> (Vec<Option<f64>>, Vec<Option<f64>>, Vec<f64>) {
+        let times_s: Vec<f64> = (0..60).map(|f| f64::from(f) / 15.0).collect();
+        let state = |t: f64| {
+            let x = ((t - 1.0) / 2.0).clamp(0.0, 1.0);
+            1.5 * x * x * (3.0 - 2.0 * x)
+        };
+        let theta = times_s
+            .iter()
+            .enumerate()
+            .map(|(f, &t)| (t <= end_s + 1e-9).then(|| state(t) + noise_rad * jitter(2 * f)))
+            .collect();
+        let phi = times_s
+            .iter()
+            .enumerate()
+            .map(|(f, &t)| {
+                (t >= start_s - 1e-9).then(|| state(t) - 0.3 + noise_rad * jitter(2 * f + 1))
+            })
+            .collect();
+        (theta, phi, times_s)
+    }
+
+    #[test]
+    fn a_state_offset_across_a_hand_over_that_speeds_up_follows_the_curve() {
+        // The turn speeds up across a 0.2 s gap: straight lines through four samples on
+        // either side miss each other there by 0.011 rad (0.6°).
+        let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.0);
+        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        assert!((c - 0.3).abs() < 2e-3, "{c}");
+        // Scattered samples are followed by a lower degree, not chased.
+        let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.02);
+        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        assert!((c - 0.3).abs() < 0.03, "{c}");
+    }
+
+    #[test]
+    fn a_precise_hand_over_outweighs_a_scattered_one() {
+        // φ = θ − 0.3 seen from 1.2 s to 2.0 s between two sightings of θ. Around the second
+        // hand-over φ scatters by up to 0.15 rad about a bias of −0.15 rad, and so does its
+        // estimate of the offset (a plain median of the two would take that one).
+        let times_s: Vec<f64> = (0..30).map(|f| f64::from(f) / 10.0).collect();
+        let theta: Vec<Option<f64>> = times_s
+            .iter()
+            .map(|&t| (t <= 1.0 + 1e-9 || t >= 2.2 - 1e-9).then_some(0.8 * t))
+            .collect();
+        let phi: Vec<Option<f64>> = times_s
+            .iter()
+            .enumerate()
+            .map(|(f, &t)| {
+                let scatter = if t > 1.55 {
+                    0.15 * jitter(f) - 0.15
+                } else {
+                    0.0
+                };
+                (1.2 - 1e-9..=2.0 + 1e-9)
+                    .contains(&t)
+                    .then_some(0.8 * t - 0.3 + scatter)
+            })
+            .collect();
+        let late: Vec<Option<f64>> = theta
+            .iter()
+            .zip(&times_s)
+            .map(|(v, &t)| v.filter(|_| t > 1.5))
+            .collect();
+        let scattered = state_offset(&late, &phi, &times_s).unwrap();
+        assert!(scattered - 0.3 > 1e-3, "{scattered}");
+        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        assert!((c - 0.3).abs() < 1e-6, "{c}");
+    }
+
+    #[test]
+    fn a_state_offset_is_handed_over_across_a_steady_turn() {
         // θ = 0.8 t seen until t = 1.0; φ = θ − 0.3 seen from t = 1.2.
         let times_s: Vec<f64> = (0..30).map(|f| f64::from(f) / 10.0).collect();
         let theta: Vec<Option<f64>> = times_s
