@@ -168,14 +168,30 @@ struct Candidate {
 /// fit on the base, for that link to count as its parent.
 const REPARENT_OUTLIER_SLACK: f64 = 0.05;
 
-/// Whether a link's fit `on_other` (relative to another movable link) explains its motion
-/// better than its fit `on_base`: a joint there too, with under `residual_ratio` of the base
-/// fit's residual and no more outliers (within [`REPARENT_OUTLIER_SLACK`]). A fit that calls
-/// the samples it cannot explain outliers has a small residual over the rest: a fridge door
-/// seen from its freezer drawer is still while the drawer slides, and those samples are its
-/// outliers there. Rigid on the base yet moving on another link is not a joint of ours.
-fn explains_better(on_other: &JointFit, on_base: &JointFit, residual_ratio: f64) -> bool {
-    on_other.kind != JointKind::Rigid
+/// Least share of the frame sets of a link's fit on the base that its fit on another movable
+/// link must cover, for that link to count as its parent.
+const REPARENT_MIN_COVERAGE: f64 = 0.5;
+
+/// Whether a link's fit `on_other` (relative to another movable link, over `other_frames`
+/// frame sets) explains its motion better than its fit `on_base` (over `base_frames`): a
+/// joint there too, over at least [`REPARENT_MIN_COVERAGE`] of the base fit's frame sets, with
+/// under `residual_ratio` of the base fit's residual and no more outliers (within
+/// [`REPARENT_OUTLIER_SLACK`]). A fit that calls the samples it cannot explain outliers has a
+/// small residual over the rest: a fridge door seen from its freezer drawer is still while the
+/// drawer slides, and those samples are its outliers there. A fit over the few frame sets
+/// where both links are seen has a small residual too: a toilet's lid seen from its seat only
+/// while both are up. Rigid on the base yet moving on another link is not a joint of ours.
+fn explains_better(
+    on_other: &JointFit,
+    other_frames: usize,
+    on_base: &JointFit,
+    base_frames: usize,
+    residual_ratio: f64,
+) -> bool {
+    #[allow(clippy::cast_precision_loss)]
+    let covers = other_frames as f64 >= REPARENT_MIN_COVERAGE * base_frames as f64;
+    covers
+        && on_other.kind != JointKind::Rigid
         && on_base.kind != JointKind::Rigid
         && on_other.residual_rms_mm < residual_ratio * on_base.residual_rms_mm
         && on_other.outlier_fraction <= on_base.outlier_fraction + REPARENT_OUTLIER_SLACK
@@ -342,8 +358,15 @@ pub fn annotate_take(
             let Some(c) = fit_on(&tracking, other, child, &options.fit)? else {
                 continue;
             };
-            let better = base_fit
-                .is_some_and(|b| explains_better(&c.fit, &b.fit, options.reparent_residual_ratio));
+            let better = base_fit.is_some_and(|b| {
+                explains_better(
+                    &c.fit,
+                    c.frames.len(),
+                    &b.fit,
+                    b.frames.len(),
+                    options.reparent_residual_ratio,
+                )
+            });
             if better
                 && best
                     .as_ref()
@@ -623,14 +646,31 @@ mod tests {
     fn a_fit_that_calls_a_third_of_the_samples_outliers_does_not_take_the_link_off_the_base() {
         let door_on_base = fit_with(JointKind::Revolute, 1.3, 0.02);
         let door_on_drawer = fit_with(JointKind::Prismatic, 0.2, 0.32);
-        assert!(!explains_better(&door_on_drawer, &door_on_base, 0.5));
+        assert!(!explains_better(
+            &door_on_drawer,
+            270,
+            &door_on_base,
+            270,
+            0.5
+        ));
         let rack_on_base = fit_with(JointKind::Revolute, 9.0, 0.08);
         let rack_on_door = fit_with(JointKind::Prismatic, 0.3, 0.03);
-        assert!(explains_better(&rack_on_door, &rack_on_base, 0.5));
+        assert!(explains_better(&rack_on_door, 270, &rack_on_base, 270, 0.5));
         // Rigid on either side is never a reason to move the link.
         let still = fit_with(JointKind::Rigid, 0.1, 0.0);
-        assert!(!explains_better(&rack_on_door, &still, 0.5));
-        assert!(!explains_better(&still, &rack_on_base, 0.5));
+        assert!(!explains_better(&rack_on_door, 270, &still, 270, 0.5));
+        assert!(!explains_better(&still, 270, &rack_on_base, 270, 0.5));
+    }
+
+    /// The virtual lab's toilet-0010: its seat is seen in 27 frame sets, all while the lid is
+    /// up with it; the lid's fit on the seat over those had under half the residual of its fit
+    /// on the base over 202, and the lid was put on the seat (its states 26° off).
+    #[test]
+    fn a_fit_over_a_few_frame_sets_seen_with_another_link_does_not_take_the_link_off_the_base() {
+        let lid_on_base = fit_with(JointKind::Revolute, 5.3, 0.0);
+        let lid_on_seat = fit_with(JointKind::Revolute, 2.3, 0.0);
+        assert!(!explains_better(&lid_on_seat, 27, &lid_on_base, 202, 0.5));
+        assert!(explains_better(&lid_on_seat, 150, &lid_on_base, 202, 0.5));
     }
 
     #[test]

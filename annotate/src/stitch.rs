@@ -7,9 +7,10 @@
 //! relative to the still base and takes the model (axis, anchor and states `θ`) of the
 //! *dominant* group: among those that move, the one through whose joint the most other groups
 //! can be placed; on a tie the link's own markers where they move clearly
-//! ([`MAIN_CLEAR_MOTION`] times the least motion), then a group that turns by 10° or more (a
-//! slide cannot turn it), then the one that moves most. Every other group's track is a rigid offset of
-//! it, `base_from_group(t) = J(θ(t)) · base_from_dominant(0) · dominant_from_group`, where `J`
+//! ([`MAIN_CLEAR_MOTION`] times the least motion) unless they only slide while another group
+//! turns by 10° or more about an axis known to 2°, then a group that turns by 10° or more (a
+//! slide cannot turn it), then the one that moves most. Every other group's track is a rigid offset of it,
+//! `base_from_group(t) = J(θ(t)) · base_from_dominant(0) · dominant_from_group`, where `J`
 //! is the joint's motion. The group's own states relative to its first kept sighting, `φ`,
 //! come from its poses alone (its rotation about the axis, or its travel along it); only
 //! their offset to `θ` is unknown, and continuity gives it. Where one group's sightings end
@@ -51,8 +52,11 @@ pub const MAX_SPREAD_MM: f64 = 25.0;
 /// A group's turn at least this large outranks groups that look like sliding, radians (10°).
 const STRONG_TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// The link's own markers keep the joint model when their track moves at least this many
-/// times the least motion of a joint.
+/// times the least motion of a joint (and turns, where another group turns clearly).
 pub const MAIN_CLEAR_MOTION: f64 = 3.0;
+/// A group's clear turn takes the model from the link's own markers that only slide where its
+/// axis is known to within this (1σ), degrees.
+const CLEAR_TURN_MAX_SIGMA_DEG: f64 = 2.0;
 /// Samples on each side of a hand-over that tie its states, at most.
 const SIDE_SAMPLES: usize = 6;
 /// Highest degree of the polynomial in time through a hand-over's samples.
@@ -551,6 +555,23 @@ fn stitch_link(
         }
         return Ok(());
     }
+    let turns_clearly = |k: usize| {
+        pieces[k].fit.as_ref().is_some_and(|(_, f)| {
+            f.kind == JointKind::Revolute
+                && f.observed_range[1] - f.observed_range[0] >= STRONG_TURN_RAD
+        })
+    };
+    // Another group turns clearly enough to take the model from markers that only slide
+    // where its axis is known too: a drawer's marker fitted by a wide arc (fridge-5024: 22°
+    // at 34 mm RMS, its axis to 18°) is no turn.
+    let any_turns = candidates.iter().any(|&(k, _)| {
+        turns_clearly(k)
+            && pieces[k].fit.as_ref().is_some_and(|(_, f)| {
+                f.axis
+                    .as_ref()
+                    .is_some_and(|a| a.axis_sigma_deg <= CLEAR_TURN_MAX_SIGMA_DEG)
+            })
+    });
     type Placements = Vec<Result<(Isometry3<f64>, usize), String>>;
     /// Placed groups, the link's own markers moving clearly, a clear turn, motion score.
     type Rank = (usize, bool, bool, f64);
@@ -568,14 +589,12 @@ fn stitch_link(
             })
             .collect();
         let count = placements.iter().filter(|p| p.is_ok()).count();
-        // The link's own markers keep the model where they show a clear motion themselves;
-        // else a clear turn outranks what looks like sliding (a door seen over a few degrees
-        // only), since a slide cannot turn a group by STRONG_TURN_RAD.
-        let main_clear = d == 0 && score >= MAIN_CLEAR_MOTION;
-        let turns = pieces[d].fit.as_ref().is_some_and(|(_, f)| {
-            f.kind == JointKind::Revolute
-                && f.observed_range[1] - f.observed_range[0] >= STRONG_TURN_RAD
-        });
+        // The link's own markers keep the model where they show a clear motion themselves,
+        // unless they only slide while another group clearly turns; else a clear turn
+        // outranks what looks like sliding (a door seen over a few degrees only), since a
+        // slide cannot turn a group by STRONG_TURN_RAD.
+        let turns = turns_clearly(d);
+        let main_clear = d == 0 && score >= MAIN_CLEAR_MOTION && (turns || !any_turns);
         let key = (count, main_clear, turns, score);
         if best.as_ref().is_none_or(|(_, k, _)| {
             key.0 > k.0 || (key.0 == k.0 && (key.1, key.2, key.3) > (k.1, k.2, k.3))
@@ -847,6 +866,42 @@ mod tests {
             &FitOptions::default(),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn markers_that_only_seem_to_slide_do_not_keep_the_model_from_a_group_that_turns() {
+        // toilet-0010: the seat's own marker, seen only while the seat was down, drifted by
+        // 34 mm (a slide to the fitter, clear enough to keep the model); the group under the
+        // seat turned by 41° while it was up. The seat was labelled prismatic.
+        let link_from_group = inner_markers_on_the_door();
+        let (mut tracking, axis, _) = door_take(&link_from_group);
+        let times_s: Vec<f64> = tracking
+            .frames
+            .iter()
+            .map(|f| (f.timestamp_ns - tracking.frames[0].timestamp_ns) as f64 * 1e-9)
+            .collect();
+        let front = &mut tracking.links[1].poses;
+        for (f, &t) in times_s.iter().enumerate() {
+            front[f] = if (2.0..=8.0).contains(&t) {
+                None
+            } else {
+                let drift = Isometry3::translation(0.04 * t / 10.0, 0.0, 0.0);
+                front[f].map(|p| Transform::from_isometry(drift * p.isometry()))
+            };
+        }
+        tracking.links[1].frames_seen = front.iter().flatten().count();
+        let warnings = stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        assert!(
+            warnings
+                .iter()
+                .any(|w| w.contains("is tracked by the latter")),
+            "{warnings:?}"
+        );
+        let fit = stitched_door_fit(&tracking);
+        assert_eq!(fit.kind, JointKind::Revolute);
+        let fitted = fit.axis.unwrap();
+        let err = pokenet_geom::safe_acos(fitted.direction.dot(&axis).abs()).to_degrees();
+        assert!(err < 1.0, "axis {err:.2}°");
     }
 
     #[test]
