@@ -104,8 +104,8 @@ pub use stitch::{
 };
 pub use track::{ChildLink, ParentLink, PoseTrack};
 pub use tracking::{
-    DetachedGroup, LinkTracking, PoseSigma, RecordingCheck, TrackOptions, TrackedFrame, Tracking,
-    check_recording, detect_only, track_take,
+    DetachedGroup, LinkTracking, PoseSigma, RecordingCheck, StitchedSigma, TrackOptions,
+    TrackedFrame, Tracking, check_recording, detect_only, track_take,
 };
 
 #[cfg(test)]

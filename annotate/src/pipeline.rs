@@ -482,6 +482,9 @@ pub fn annotate_take(
         let time =
             |sample: usize| tracking.frames[c.frames[sample.min(c.frames.len() - 1)]].timestamp_ns;
         let name = format!("{}_to_{}", name_of(c.parent), name_of(child));
+        // A stitched track's own fit takes its groups' placements as known (see
+        // `StitchedSigma`).
+        let stitched = tracking.links[child].stitched_sigma;
         if fit.bic_margin.is_some_and(|m| m < options.weak_bic_margin) {
             warnings.push(format!(
                 "joint {name}: weak BIC margin {:.1} to the runner-up model",
@@ -501,8 +504,12 @@ pub fn annotate_take(
             kind: fit.kind,
             axis: [direction.x, direction.y, direction.z],
             anchor_m: [anchor.x, anchor.y, anchor.z],
-            axis_sigma_deg: axis.axis_sigma_deg,
-            anchor_sigma_mm: axis.anchor_sigma_mm,
+            axis_sigma_deg: stitched.map_or(axis.axis_sigma_deg, |s| {
+                axis.axis_sigma_deg.max(s.axis_sigma_deg)
+            }),
+            anchor_sigma_mm: stitched.map_or(axis.anchor_sigma_mm, |s| {
+                axis.anchor_sigma_mm.max(s.anchor_sigma_mm)
+            }),
             state_unit: if fit.kind == JointKind::Revolute {
                 "rad".into()
             } else {

@@ -31,6 +31,13 @@
 //! after all and the link is left as it was tracked. Where the link's own markers cannot be
 //! placed but a dominant group can carry the link, the link is tracked by that group instead.
 //!
+//! The placements are made through the dominant group's joint, so a fit over the stitched
+//! track takes each placed group's six degrees of freedom as known and its 1σ is too small
+//! (dishwasher-0004: 0.14° for an axis 2.0° off). With those offsets free only each group's
+//! own motion tells the joint, so a stitched link records the least 1σ its joint can claim,
+//! the placed groups' own fits combined by inverse variance ([`StitchedSigma`]); the pipeline
+//! reports the larger of it and the stitched fit's.
+//!
 //! The base stands still in front of still cameras: its groups are placed from their
 //! averaged poses.
 
@@ -39,7 +46,7 @@ use pokenet_geom::Transform;
 use pokenet_geom::frame::{Camera, Link, Marker};
 
 use crate::pipeline::{MIN_FIT_FRAMES, centroid_m, fit_relative, relative_poses, static_pose};
-use crate::{AnnotateError, FitOptions, JointFit, JointKind, Tracking};
+use crate::{AnnotateError, FitOptions, JointFit, JointKind, StitchedSigma, Tracking};
 
 /// Longest gap between one group's last sighting and the other's first that still ties their
 /// states, seconds.
@@ -170,6 +177,38 @@ fn merge(
         }
     }
     link.frames_seen = link.poses.iter().flatten().count();
+}
+
+/// The least 1σ a fit over a stitched track can claim ([`StitchedSigma`]): the placed pieces'
+/// own fits of the joint's type, their information summed; the anchor's taken at `anchor`
+/// (a piece's anchor 1σ grows along the axis by its axis 1σ). Pieces whose own fit is of
+/// another type, or has no finite 1σ, tell nothing. `None` where none tells anything.
+fn stitched_sigma(
+    pieces: &[Piece],
+    placed: &[Option<Isometry3<f64>>],
+    kind: JointKind,
+    anchor: &Point3<f64>,
+) -> Option<StitchedSigma> {
+    let (mut axis_information, mut anchor_information) = (0.0, 0.0);
+    for (piece, _) in pieces.iter().zip(placed).filter(|(_, x)| x.is_some()) {
+        let Some((_, fit)) = &piece.fit else {
+            continue;
+        };
+        let Some(axis) = fit.axis.as_ref().filter(|_| fit.kind == kind) else {
+            continue;
+        };
+        let axis_rad = axis.axis_sigma_deg.to_radians();
+        let along_m = (anchor - axis.anchor_m).dot(&axis.direction);
+        let anchor_m = (axis.anchor_sigma_mm * 1e-3).hypot(axis_rad * along_m);
+        if axis_rad.is_finite() && axis_rad > 0.0 && anchor_m.is_finite() && anchor_m > 0.0 {
+            axis_information += axis_rad.powi(-2);
+            anchor_information += anchor_m.powi(-2);
+        }
+    }
+    (axis_information > 0.0).then(|| StitchedSigma {
+        axis_sigma_deg: axis_information.sqrt().recip().to_degrees(),
+        anchor_sigma_mm: anchor_information.sqrt().recip() * 1e3,
+    })
 }
 
 /// The joint's motion `J(q)` in the parent frame.
@@ -684,7 +723,7 @@ fn stitch_link(
     let stitched = relative_poses(tracking, 0, &tracking.links[link].poses);
     let centroid = centroid_m(tracking.links[link].link_from_marker.values());
     let refit = fit_relative(&stitched, &[], centroid, &times_ns, options)?;
-    if let Some((_, fit)) = refit
+    if let Some((_, fit)) = &refit
         && fit.kind != kind
     {
         let mut restored = before;
@@ -697,6 +736,15 @@ fn stitch_link(
         }
         tracking.links[link] = restored;
         warnings.retain(|w| !w.starts_with(&format!("link {name:?}: ")));
+    } else if let Some(axis) = refit.as_ref().and_then(|(_, f)| f.axis.as_ref()) {
+        // Pieces that make up the link's track: its own markers where placed, and every
+        // placed group (the dominant one among them).
+        let tracked_by = (1..pieces.len()).filter(|&k| placed[k].is_some()).count()
+            + usize::from(placed[0].is_some());
+        if tracked_by >= 2 {
+            tracking.links[link].stitched_sigma =
+                stitched_sigma(&pieces, &placed, kind, &axis.anchor_m);
+        }
     }
     Ok(())
 }
@@ -781,6 +829,7 @@ mod tests {
                 flips_corrected: 0,
                 markers_rejected: 0,
                 detached: Vec::new(),
+                stitched_sigma: None,
             };
         let mut door = link("door", front, 21);
         door.detached.push(DetachedGroup {
@@ -866,6 +915,59 @@ mod tests {
             &FitOptions::default(),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn a_stitched_links_sigma_is_what_its_groups_own_motions_tell() {
+        // dishwasher-0004: the door's front markers turned 24° and its inner ones 33° while
+        // seen; the fit over the stitched track, which takes the inner group's placement
+        // (made through the front's hinge) as known, claimed 0.14° for an axis 2.0° off.
+        let (mut tracking, _, _) = door_take(&inner_markers_on_the_door());
+        let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+        let options = FitOptions::default();
+        let own = |poses: &[Option<Transform<Camera, Link>>], centroid: Point3<f64>| {
+            let relative = relative_poses(&tracking, 0, poses);
+            let (_, fit) = fit_relative(&relative, &[], centroid, &times_ns, &options)
+                .unwrap()
+                .unwrap();
+            assert_eq!(fit.kind, JointKind::Revolute);
+            fit.axis.unwrap()
+        };
+        let door = &tracking.links[1];
+        let front = own(&door.poses, centroid_m(door.link_from_marker.values()));
+        let group = &door.detached[0];
+        let inner = own(&group.poses, centroid_m(group.group_from_marker.values()));
+        stitch_detached_groups(&mut tracking, &options).unwrap();
+        assert!(tracking.links[1].detached.is_empty());
+        let floor = tracking.links[1]
+            .stitched_sigma
+            .expect("a stitched link has a least 1σ");
+        let combined = (front.axis_sigma_deg.powi(-2) + inner.axis_sigma_deg.powi(-2)).sqrt();
+        assert!(
+            (floor.axis_sigma_deg * combined - 1.0).abs() < 1e-9,
+            "{} vs {} and {}",
+            floor.axis_sigma_deg,
+            front.axis_sigma_deg,
+            inner.axis_sigma_deg
+        );
+        // Neither group alone is as sure as both; the stitched track's own fit claims more.
+        assert!(floor.axis_sigma_deg < front.axis_sigma_deg.min(inner.axis_sigma_deg));
+        assert!(floor.anchor_sigma_mm.is_finite() && floor.anchor_sigma_mm > 0.0);
+        let stitched = stitched_door_fit(&tracking).axis.unwrap();
+        assert!(
+            stitched.axis_sigma_deg < floor.axis_sigma_deg,
+            "{} vs {}",
+            stitched.axis_sigma_deg,
+            floor.axis_sigma_deg
+        );
+    }
+
+    #[test]
+    fn a_link_tracked_as_one_constellation_has_no_stitched_sigma() {
+        let (mut tracking, _, _) = door_take(&inner_markers_on_the_door());
+        tracking.links[1].detached.clear();
+        stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        assert!(tracking.links[1].stitched_sigma.is_none());
     }
 
     #[test]

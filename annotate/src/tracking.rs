@@ -171,6 +171,24 @@ pub struct LinkTracking {
     /// `pokenet_annotate::stitch_detached_groups`).
     #[serde(default)]
     pub detached: Vec<DetachedGroup>,
+    /// Where detached groups were stitched onto the link: the least 1σ a joint fitted to the
+    /// stitched track can claim (see `pokenet_annotate::stitch_detached_groups`). `None` for a
+    /// link tracked as one constellation.
+    #[serde(default)]
+    pub stitched_sigma: Option<StitchedSigma>,
+}
+
+/// The least 1σ of a joint fitted to a stitched link's track: the joint as its placed groups'
+/// own fits tell it, combined by inverse variance. Each group's placement on the link is
+/// computed through the joint it is stitched by, so a fit over the stitched track takes six
+/// degrees of freedom per group as known and its own 1σ is too small; with those offsets free,
+/// only each group's own motion tells the axis, and their information adds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StitchedSigma {
+    /// Axis 1σ, degrees.
+    pub axis_sigma_deg: f64,
+    /// Anchor 1σ at the stitched track's anchor, millimetres.
+    pub anchor_sigma_mm: f64,
 }
 
 /// A group of a link's markers tracked on its own ([`LinkTracking::detached`]).
@@ -1932,6 +1950,7 @@ pub fn track_take(
                     unplaced_because: None,
                 })
                 .collect(),
+            stitched_sigma: None,
         });
     }
     Ok(Tracking {
