@@ -5,6 +5,10 @@
 #
 #   scripts/bench-annotate-accuracy.sh [TAKES=55] [OUT=target/bench-annotate-accuracy] [FPS=15]
 #
+# ANNOTATE_CONFIG=FILE labels with those annotation settings (`annotate batch --config`), e.g. a
+# YAML file `track: {edge_refinement: true}`; give each setting its own OUT, since finished
+# labels are skipped.
+#
 # Resumable: finished takes and labels are kept and skipped. About 20 s per take on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,5 +18,6 @@ fps="${3:-15}"
 cargo build --release --quiet
 pokenet=./target/release/pokenet
 "$pokenet" sim --out-dir "$out/takes" --count "$takes" --fps "$fps" --color-encoding mono8
-"$pokenet" annotate batch --recordings "$out/takes" --out "$out/labels" || true
+"$pokenet" annotate batch --recordings "$out/takes" --out "$out/labels" \
+    ${ANNOTATE_CONFIG:+--config "$ANNOTATE_CONFIG"} || true
 "$pokenet" annotate eval --labels "$out/labels" --truth "$out/takes" "${@:4}"
