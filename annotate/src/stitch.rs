@@ -406,7 +406,7 @@ fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> 
             (h.c, variance)
         })
         .collect();
-    let direct: Vec<f64> = theta
+    let mut direct: Vec<f64> = theta
         .iter()
         .zip(phi)
         .filter_map(|(a, b)| Some((*a)? - (*b)?))
@@ -415,12 +415,9 @@ fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> 
         // Their median, with the variance of a median from their scatter (MAD) where there
         // are enough of them to show one.
         let m = direct.len();
-        let mut sorted = direct;
-        sorted.sort_by(f64::total_cmp);
-        let median = sorted[m / 2];
-        let mut deviations: Vec<f64> = sorted.iter().map(|d| (d - median).abs()).collect();
-        deviations.sort_by(f64::total_cmp);
-        let sigma = 1.4826 * deviations[m / 2];
+        let median = crate::fit::median(&mut direct);
+        let mut deviations: Vec<f64> = direct.iter().map(|d| (d - median).abs()).collect();
+        let sigma = 1.4826 * crate::fit::median(&mut deviations);
         let variance =
             (m >= 3 && sigma > 0.0).then(|| sigma * sigma * std::f64::consts::FRAC_PI_2 / m as f64);
         estimates.push((median, variance));
