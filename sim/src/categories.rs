@@ -1196,6 +1196,19 @@ fn washing_machine(rng: &mut ChaCha8Rng, instance: String) -> ArticulatedObject 
         &p.interior,
     );
     b.face(drawer, front.front_face(1.0));
+    // The tray's sides just behind the front: inside the machine while it is shut, in view
+    // once it slides out, where the hand pulling the front can hide all of the front from both
+    // cameras.
+    let sides = Aabb::new(
+        front.x0 + 0.005,
+        front.x1 - 0.005,
+        -d / 2.0,
+        -d / 2.0 + 0.12,
+        front.z0 + 0.005,
+        front.z1 - 0.01,
+    );
+    b.face(drawer, sides.left_face(0.5));
+    b.face(drawer, sides.right_face(0.5));
     let handle = Point3::new(
         (front.x0 + front.x1) / 2.0,
         -d / 2.0 - 0.015,

@@ -1273,4 +1273,37 @@ mod tests {
             "links out of the cameras' view too often: {short:?}"
         );
     }
+
+    /// Washing machines 17, 28 and 39 of the accuracy benchmark: the demonstrator's hand on
+    /// the detergent drawer's handle and forearm hid all of the drawer's front from both
+    /// cameras, so its one marker there was never seen while it moved and no joint could be
+    /// labelled. The tray's sides, in view once it slides out, now carry markers too: a marker
+    /// is in view over at least the outer part of its travel (5 of the 13 sampled states; none
+    /// before).
+    #[test]
+    fn a_detergent_drawer_whose_front_the_hand_hides_keeps_a_marker_in_view() {
+        for seed in [17, 28, 39] {
+            let category = Category::WashingMachine;
+            let config = SimConfig::object(category, seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+            let (scene, _, sim_rig) = scene_of(&config, category, &mut rng).unwrap();
+            let cameras = placement_cameras(&sim_rig);
+            let dictionary = ArucoDictionary::from_name(&config.markers.dictionary).unwrap();
+            let coverage = crate::markers::link_coverage(
+                &scene.object,
+                &dictionary,
+                &cameras,
+                scene.hand.as_ref(),
+            );
+            let drawer = coverage
+                .iter()
+                .find(|c| c.name == "detergent_drawer")
+                .unwrap();
+            assert!(
+                drawer.seen_one >= 5.0 / 13.0 - 1e-9,
+                "washing machine {seed}: the drawer is in view in {:.2} of its states",
+                drawer.seen_one
+            );
+        }
+    }
 }
