@@ -975,6 +975,25 @@ fn consensus(samples: &[Vec<Candidate>]) -> Option<Consensus> {
     })
 }
 
+/// Co-observations that must agree on a pair's relative pose for it to tie the two markers.
+const MIN_SUPPORT: usize = 3;
+
+/// Share of a pair's co-observations that must agree on its relative pose. Low: two markers
+/// of one link are rigidly tied, so agreement beyond chance is what counts, and small markers
+/// seen at a slant agree within the tolerance in only a minority of views (a washing machine
+/// door's 4.5 cm markers across its porthole: 62 of 422), while the planar flips' wrong
+/// combinations drift apart as the link moves.
+const MIN_SUPPORT_FRACTION: f64 = 0.1;
+
+impl Consensus {
+    /// Whether the relative pose ties a pair seen together `co_observations` times.
+    fn ties(&self, co_observations: usize) -> bool {
+        #[allow(clippy::cast_precision_loss)]
+        let enough = self.support as f64 >= MIN_SUPPORT_FRACTION * co_observations as f64;
+        self.support >= MIN_SUPPORT && enough
+    }
+}
+
 /// A candidate relative pose `a_from_b` with its reprojection cost, px.
 type Candidate = (Isometry3<f64>, f64);
 
@@ -1035,8 +1054,7 @@ fn marker_groups(input: &LinkInput<'_>) -> (Vec<MarkerGroup>, Vec<String>) {
     let mut ambiguous: BTreeSet<(u32, u32)> = BTreeSet::new();
     for (key, samples) in &pairs {
         if let Some(c) = consensus(samples)
-            && c.support >= 3
-            && c.support * 10 >= samples.len() * 3
+            && c.ties(samples.len())
         {
             if c.ambiguous {
                 ambiguous.insert(*key);
@@ -2291,6 +2309,41 @@ mod tests {
         assert!(!c.ambiguous);
         let (angle, dist) = pose_distance(&c.a_from_b, &truth);
         assert!(angle < 1e-9 && dist < 1e-9);
+    }
+
+    /// washing_machine-0006 of the accuracy benchmark: two 4.5 cm markers on a door, seen
+    /// together 422 times, agreed within the consensus tolerance in 62; the pair was not tied
+    /// (30 % were required), the marker was tracked on its own and stitched 4° off.
+    #[test]
+    fn small_slanted_markers_that_agree_in_a_minority_of_views_are_tied() {
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.3, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1),
+        );
+        let scattered = |i: u32| {
+            let a = f64::from(i);
+            Isometry3::from_parts(
+                Translation3::new(0.3 + 0.05 * (a * 0.7).sin(), 0.05 * (a * 1.3).cos(), 0.0),
+                UnitQuaternion::from_euler_angles(0.3 * (a * 0.9).sin(), 0.2, 0.1),
+            )
+        };
+        let samples: Vec<Vec<Candidate>> = (0..140)
+            .map(|i| {
+                if i % 7 == 0 {
+                    vec![(truth, 0.3), (scattered(i), 0.3)]
+                } else {
+                    vec![(scattered(i), 0.3), (scattered(i + 500), 0.3)]
+                }
+            })
+            .collect();
+        let c = consensus(&samples).unwrap();
+        let (angle, dist) = pose_distance(&c.a_from_b, &truth);
+        assert!(angle < 1e-9 && dist < 1e-9, "{angle} rad, {dist} m");
+        assert_eq!(c.support, 20);
+        assert!(c.ties(samples.len()), "20 of 140 agree");
+        // Two agreeing views are chance, whatever their share.
+        let few = &samples[..8];
+        assert!(!consensus(few).unwrap().ties(few.len()));
     }
 }
 
