@@ -286,6 +286,7 @@ pub fn fit_joint(track: &PoseTrack, options: &FitOptions) -> Result<JointFit, An
             residual_rms_mm: rms_mm,
         });
     }
+    explained_turn_gate(&mut candidates, &fits, with_rot, options);
     let chosen = candidates
         .iter()
         .enumerate()
@@ -429,6 +430,59 @@ fn gate(kind: JointKind, f: &Fitted, moving: bool, o: &FitOptions) -> Option<Str
             } else {
                 None
             }
+        }
+    }
+}
+
+/// How many more of the track's samples (as a fraction) a rigid or prismatic candidate may
+/// call outliers than a revolute one that turns clearly, before it is ruled out.
+const EXPLAINED_TURN_OUTLIERS: f64 = 0.15;
+
+/// Multiple of [`FitOptions::min_rotation_rad`] a revolute candidate's inliers must turn for
+/// [`explained_turn_gate`].
+const EXPLAINED_TURN_ROTATIONS: f64 = 10.0;
+
+/// Rules out rigid and prismatic candidates on a full-pose track that turns where they
+/// cannot: an eligible revolute candidate whose inliers turn by at least
+/// [`EXPLAINED_TURN_ROTATIONS`] × the least rotation explains all but a share of the samples
+/// that is [`EXPLAINED_TURN_OUTLIERS`] smaller. The outlier model would otherwise let a model
+/// that cannot turn explain one stretch tightly and call the rest (a door's closed pose and
+/// its opening, a third of the take) outliers, which BIC can prefer over a revolute fit whose
+/// residuals are loose where one small marker sees the open door at a slant.
+fn explained_turn_gate(
+    candidates: &mut [CandidateFit],
+    fits: &[Option<Fitted>],
+    with_rot: bool,
+    options: &FitOptions,
+) {
+    let revolute = JointKind::ALL
+        .iter()
+        .position(|k| *k == JointKind::Revolute)
+        .and_then(|i| Some((&candidates[i], fits[i].as_ref()?)));
+    let Some((turning, fit)) = revolute else {
+        return;
+    };
+    let turn = state_range(fit);
+    if !(with_rot
+        && turning.eligible
+        && turn >= EXPLAINED_TURN_ROTATIONS * options.min_rotation_rad)
+    {
+        return;
+    }
+    let turning_outliers = turning.outlier_fraction;
+    for c in candidates.iter_mut() {
+        if c.kind != JointKind::Revolute
+            && c.eligible
+            && c.outlier_fraction >= turning_outliers + EXPLAINED_TURN_OUTLIERS
+        {
+            c.eligible = false;
+            c.rejected_because = Some(format!(
+                "it calls {:.0} % of the samples outliers where a revolute joint turning {:.0}° \
+                 explains all but {:.0} %",
+                c.outlier_fraction * 100.0,
+                turn.to_degrees(),
+                turning_outliers * 100.0
+            ));
         }
     }
 }

@@ -37,7 +37,11 @@
 //!    that moves less than [`FitOptions::min_travel_m`] and turns less than
 //!    [`FitOptions::min_rotation_rad`] is rigid; a prismatic joint needs that travel, a
 //!    revolute one that rotation (or [`FitOptions::min_rotation_position_only_rad`] of bend
-//!    for a position-only track).
+//!    for a position-only track). On a full-pose track whose revolute candidate turns by at
+//!    least ten times that rotation, a rigid or prismatic candidate that calls 15 % more of
+//!    the samples outliers is ruled out: it cannot turn, and the outlier model would let it
+//!    explain one stretch tightly and drop the turn (a door left open where one slanted
+//!    marker sees it, its position scattered along that camera's ray).
 //! 4. **Uncertainty** from the refined fit's covariance, `s²·(JᵀJ)⁻¹` with the states
 //!    eliminated, scaled by the reduced chi-square `s²` and inflated by `(1+ρ)/(1−ρ)` for the
 //!    lag-1 autocorrelation `ρ` of the residuals (filtered or drifting tracks).

@@ -864,3 +864,50 @@ fn poorly_measured_samples_do_not_start_an_operation() {
     let onset = measured.operations[0].onset_sample;
     assert!((100..=104).contains(&onset), "onset {onset}");
 }
+
+/// The virtual lab's washing_machine-0017 door: closed and opened 84° while two cameras see
+/// its markers, then left open where one small marker seen at a slant is all that pins it, its
+/// position off by centimetres along that camera's ray and scattered along it. A prismatic
+/// joint along the ray explained the open stretch tightly and called the closed pose and the
+/// opening (a third of the take) outliers, and BIC preferred it over the revolute fit that
+/// explains every sample, loosely (fails so before the explained-turn gate).
+#[test]
+fn a_door_left_open_where_one_slanted_marker_sees_it_is_revolute_not_a_slide_along_the_ray() {
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let axis = Unit::new_normalize(Vector3::new(0.0, 0.0, -1.0));
+    let anchor = Vector3::new(-0.21, -0.32, 0.0);
+    let p0 = Vector3::new(-0.16, -0.32, 0.35);
+    let ray = Vector3::new(0.55, -0.47, -0.69).normalize();
+    let open_rad = 84.0_f64.to_radians();
+    let poses: Vec<_> = (0..138)
+        .map(|i| {
+            let f = smoothstep((f64::from(i) - 22.0) / 25.0);
+            let pose = noisy_door_pose(
+                &mut rng,
+                (&axis, anchor, p0),
+                f * open_rad,
+                0.0008,
+                1.0_f64.to_radians(),
+            );
+            if i < 47 {
+                return pose;
+            }
+            let along_m = 0.05 + 0.02 * gauss(&mut rng);
+            let turn = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng))
+                * 2.0_f64.to_radians();
+            Transform::from_parts(
+                pose.translation_m() + ray * along_m,
+                UnitQuaternion::from_scaled_axis(turn) * pose.rotation(),
+            )
+        })
+        .collect();
+    let fit = fit_joint(
+        &PoseTrack::from_poses(&poses).unwrap(),
+        &FitOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(fit.kind, JointKind::Revolute, "{:#?}", fit.candidates);
+    let found = fit.axis.unwrap().direction.into_inner();
+    let axis_deg = pokenet_geom::safe_acos(found.dot(&axis).abs()).to_degrees();
+    assert!(axis_deg < 5.0, "axis {axis_deg:.2}°");
+}
