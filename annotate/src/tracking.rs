@@ -93,10 +93,10 @@ pub struct TrackOptions {
     /// corner error drops from ~0.7 px to ~0.1 px). Off by default for now: dim markers fail
     /// its checks and keep `OpenCV`'s corners, and where few such views are fused across the
     /// cameras their inset can no longer be estimated, which made single dim markers worse.
-    /// On the 55 takes of `scripts/bench-annotate-accuracy.sh` it halves the axis error and
-    /// cuts the anchor's by a third (median 0.126° → 0.068°, 2.95 → 1.87 mm, states 0.225° →
-    /// 0.159°) but gets three more joints' structure wrong (a toilet seat seen in few frames
-    /// prismatic, a detergent drawer unseen while it moved not labelled, one order).
+    /// On the 55 takes of `scripts/bench-annotate-accuracy.sh` it halves the median axis error
+    /// (0.125° → 0.069°, states 0.216° → 0.185°) and brings the anchors' 1σ closer to honest
+    /// (84.5 % → 89.7 % within 2σ), but the median anchor error grows (1.78 → 2.11 mm) and one
+    /// take's order goes wrong (a washing machine's detergent drawer seen in few frames).
     pub edge_refinement: bool,
     /// The colour cameras' transfer function, which the edge refinement undoes.
     pub camera_response: CameraResponse,
