@@ -1275,11 +1275,11 @@ mod tests {
     }
 
     /// Washing machines 17, 28 and 39 of the accuracy benchmark: the demonstrator's hand on
-    /// the detergent drawer's handle and forearm hid all of the drawer's front from both
+    /// the detergent drawer's handle and the forearm hid all of the drawer's front from both
     /// cameras, so its one marker there was never seen while it moved and no joint could be
     /// labelled. The tray's sides, in view once it slides out, now carry markers too: a marker
-    /// is in view over at least the outer part of its travel (5 of the 13 sampled states; none
-    /// before).
+    /// is in view over at least the outer part of its travel (5 of the 13 sampled states;
+    /// washing machine 17's drawer was in view in none before).
     #[test]
     fn a_detergent_drawer_whose_front_the_hand_hides_keeps_a_marker_in_view() {
         for seed in [17, 28, 39] {
