@@ -734,11 +734,9 @@ fn stitch_link(
         tracking.links[link] = restored;
         warnings.retain(|w| !w.starts_with(&format!("link {name:?}: ")));
     } else if let Some(axis) = refit.as_ref().and_then(|(_, f)| f.axis.as_ref()) {
-        // Pieces that make up the link's track: its own markers where placed, and every
-        // placed group (the dominant one among them).
-        let tracked_by = (1..pieces.len()).filter(|&k| placed[k].is_some()).count()
-            + usize::from(placed[0].is_some());
-        if tracked_by >= 2 {
+        // Two or more pieces make up the link's track (its own markers where placed, and
+        // every placed group, the dominant one among them).
+        if placed.iter().flatten().count() >= 2 {
             tracking.links[link].stitched_sigma =
                 stitched_sigma(&pieces, &placed, kind, &axis.anchor_m);
         }
