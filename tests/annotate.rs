@@ -265,7 +265,8 @@ fn batch_is_resumable_lists_failures_and_shards() {
     assert!(!one.join("labels.json").exists());
 }
 
-/// `bench annotate` prints both rates (the figures are the benchmark's, not asserted here).
+/// `bench annotate` prints both rates and their ratio over the runs asked for (the figures are
+/// the benchmark's, not asserted here).
 #[test]
 fn bench_annotate_reports_both_rates() {
     let o = pokenet(&[
@@ -273,12 +274,16 @@ fn bench_annotate_reports_both_rates() {
         os("annotate"),
         os("--seconds"),
         os("1"),
+        os("--repeat"),
+        os("2"),
         os("--json"),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["frame_sets"].as_u64().unwrap() > 10, "{v}");
     assert_eq!(v["cameras"], 2);
+    assert_eq!(v["runs"], 2);
+    assert!(v["ratio_to_detection"].as_f64().unwrap() > 0.0, "{v}");
     assert!(
         v["detect_sets_per_s"].as_f64().unwrap() > 0.0
             && v["annotate_sets_per_s"].as_f64().unwrap() > 0.0,

@@ -27,12 +27,15 @@
 //!    (analytic Jacobian through the Brown–Conrady model), dropping the worst marker view while
 //!    its RMS exceeds [`TrackOptions::max_reprojection_px`] and refitting. Where two candidates
 //!    explain the corners equally well (one small marker in one camera), the one nearest the
-//!    previous frame set's pose wins.
+//!    previous frame set's pose wins. The frame sets are fitted in parallel from the starts
+//!    their own views and the previous pass give; a walk in order then adds the previous frame
+//!    set's pose where it makes a start of its own and settles the ties, so the poses are
+//!    those of a pass made in order.
 //! 5. **Time**: the cameras are not synchronised (a frame of camera 1 may be ~16 ms from the
 //!    reference frame). Each view is compared with the link pose predicted at that view's own
 //!    timestamp, `rig_from_link(t_ref + τ) = rig_from_link(t_ref) · exp(τ·ξ)`, with the link's
 //!    body velocity `ξ` taken from the neighbouring frame sets' poses.
-//! 6. **Refinement**, twice: velocities from the last pass, every non-anchor marker's
+//! 6. **Refinement**, four rounds: velocities from the last pass, every non-anchor marker's
 //!    `link_from_marker` refitted by Levenberg–Marquardt over all its views with the link poses
 //!    fixed (block-coordinate bundle adjustment), then the link poses again.
 //!
@@ -1203,46 +1206,72 @@ fn pose_pass(
     let mut flips = 0;
     let mut rejected = 0;
     let mut inset = vec![InsetStats::default(); input.cameras.len()];
-    for (f, observations) in input.frames.iter().enumerate() {
-        let (terms, index) = frame_terms(input, observations, constellation, &velocities[f]);
-        if terms.is_empty() {
+    // Per frame set, in parallel: its terms and the fits from the starts its own views and the
+    // last pass give. The prior, the pose chosen for the frame set before, is known only in
+    // order; where it makes a start of its own, that fit is made below.
+    let prepared: Vec<Option<PreparedFrame>> = input
+        .frames
+        .par_iter()
+        .enumerate()
+        .map(|(f, observations)| {
+            let (terms, index) = frame_terms(input, observations, constellation, &velocities[f]);
+            if terms.is_empty() {
+                return None;
+            }
+            // Candidates: every planar solution of every view, (the prior,) the last pass's pose.
+            let mut candidates: Vec<Isometry3<f64>> = Vec::new();
+            for (t, &i) in terms.iter().zip(&index) {
+                let o = &observations[i];
+                let rig_from_camera = input.cameras[o.camera].camera_from_rig.inverse();
+                for (camera_from_marker, _) in &o.solutions {
+                    candidates.push(rig_from_camera * camera_from_marker * t.right.inverse());
+                }
+            }
+            let solutions = candidates.len();
+            candidates.extend(previous_pass.get(f).copied().flatten());
+            let scored: Vec<(f64, Isometry3<f64>)> = candidates
+                .iter()
+                .map(|x| (truncated_cost(&terms, x, cap_px2), *x))
+                .collect();
+            let fits = distinct_starts(scored.clone())
+                .into_iter()
+                .map(|x| (x, robust_fit(&x, &terms, max_px)))
+                .collect();
+            Some(PreparedFrame {
+                terms,
+                index,
+                scored,
+                solutions,
+                fits,
+            })
+        })
+        .collect();
+    for (f, (observations, frame)) in input.frames.iter().zip(&prepared).enumerate() {
+        let Some(frame) = frame else {
             fits.push(None);
             continue;
-        }
+        };
+        let (terms, index) = (&frame.terms, &frame.index);
         let prior = last
             .filter(|(t, _)| input.times_s[f] - t <= PRIOR_S)
             .map(|(_, x)| x);
-        // Candidates: every planar solution of every view, the prior, the last pass's pose.
-        let mut candidates: Vec<Isometry3<f64>> = Vec::new();
-        for (t, &i) in terms.iter().zip(&index) {
-            let o = &observations[i];
-            let rig_from_camera = input.cameras[o.camera].camera_from_rig.inverse();
-            for (camera_from_marker, _) in &o.solutions {
-                candidates.push(rig_from_camera * camera_from_marker * t.right.inverse());
+        let starts = match prior {
+            Some(prior) => {
+                let mut scored = frame.scored.clone();
+                scored.insert(
+                    frame.solutions,
+                    (truncated_cost(terms, &prior, cap_px2), prior),
+                );
+                distinct_starts(scored)
             }
-        }
-        candidates.extend(prior);
-        candidates.extend(previous_pass.get(f).copied().flatten());
-        let mut scored: Vec<(f64, Isometry3<f64>)> = candidates
-            .iter()
-            .map(|x| (terms.iter().map(|t| t.truncated_cost(x, cap_px2)).sum(), *x))
-            .collect();
-        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut starts: Vec<Isometry3<f64>> = Vec::new();
-        for (_, x) in &scored {
-            if starts.iter().all(|s| {
-                let (angle, dist) = pose_distance(s, x);
-                angle > 1f64.to_radians() || dist > 0.005
-            }) {
-                starts.push(*x);
-                if starts.len() == 3 {
-                    break;
-                }
-            }
-        }
+            None => frame.fits.iter().map(|(x, _)| *x).collect(),
+        };
         let mut results: Vec<Fit> = starts
             .iter()
-            .filter_map(|x| robust_fit(x, &terms, max_px))
+            .filter_map(|x| match frame.fits.iter().find(|(y, _)| same_pose(x, y)) {
+                Some((_, fit)) => fit.clone(),
+                None => robust_fit(x, terms, max_px),
+            })
             .collect();
         // Most views kept, then lowest RMS.
         results.sort_by(|a, b| {
@@ -1279,13 +1308,13 @@ fn pose_pass(
                     .map(|(&i, _)| observations[i].camera)
                     .collect();
                 if cameras_kept.len() >= 2 {
-                    for ((t, &i), kept) in terms.iter().zip(&index).zip(&fit.kept) {
+                    for ((t, &i), kept) in terms.iter().zip(index).zip(&fit.kept) {
                         if *kept && !observations[i].refined {
                             inset[observations[i].camera].add(t, &fit.x);
                         }
                     }
                 }
-                for ((t, &i), kept) in terms.iter().zip(&index).zip(&fit.kept) {
+                for ((t, &i), kept) in terms.iter().zip(index).zip(&fit.kept) {
                     let o = &observations[i];
                     if !kept || o.solutions.len() < 2 {
                         continue;
@@ -1300,13 +1329,62 @@ fn pose_pass(
                 }
             }
         }
-        // Only the fit kept needs its sigma.
-        if let Some(fit) = &mut chosen {
-            fit.sigma_per_px = pose_sigma_per_px(&fit.x, &terms, &fit.kept);
-        }
         fits.push(chosen);
     }
+    // Only the fits kept need their sigmas.
+    fits.par_iter_mut().zip(&prepared).for_each(|(fit, frame)| {
+        if let (Some(fit), Some(frame)) = (fit, frame) {
+            fit.sigma_per_px = pose_sigma_per_px(&fit.x, &frame.terms, &fit.kept);
+        }
+    });
     (fits, flips, rejected, inset)
+}
+
+/// One frame set of a [`pose_pass`], made ready in parallel with the others.
+struct PreparedFrame {
+    terms: Vec<Term>,
+    /// Per term, its observation.
+    index: Vec<usize>,
+    /// The candidate starts but the prior, with their costs: the planar solutions, then the
+    /// last pass's pose.
+    scored: Vec<(f64, Isometry3<f64>)>,
+    /// How many of `scored` are planar solutions (the prior goes after them).
+    solutions: usize,
+    /// The fits from the starts `scored` gives without the prior.
+    fits: Vec<(Isometry3<f64>, Option<Fit>)>,
+}
+
+/// Sum of the terms' truncated costs at `x`, px².
+fn truncated_cost(terms: &[Term], x: &Isometry3<f64>, cap_px2: f64) -> f64 {
+    terms.iter().map(|t| t.truncated_cost(x, cap_px2)).sum()
+}
+
+/// Up to three starts for the pose fit: the candidates in order of cost (ties in their given
+/// order), each at least 1° or 5 mm from those before.
+fn distinct_starts(mut scored: Vec<(f64, Isometry3<f64>)>) -> Vec<Isometry3<f64>> {
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut starts: Vec<Isometry3<f64>> = Vec::new();
+    for (_, x) in &scored {
+        if starts.iter().all(|s| {
+            let (angle, dist) = pose_distance(s, x);
+            angle > 1f64.to_radians() || dist > 0.005
+        }) {
+            starts.push(*x);
+            if starts.len() == 3 {
+                break;
+            }
+        }
+    }
+    starts
+}
+
+/// Whether two poses are the same numbers, bit for bit (a start whose fit is already made).
+fn same_pose(a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
+    let bits = |x: &Isometry3<f64>| {
+        let (t, q) = (x.translation.vector, x.rotation.coords);
+        [t.x, t.y, t.z, q.x, q.y, q.z, q.w].map(f64::to_bits)
+    };
+    bits(a) == bits(b)
 }
 
 /// Least-squares statistics of the corner inset: how far (px) the detected black square's
@@ -1874,7 +1952,10 @@ pub fn track_take(
     // corners are corrected and the links tracked again.
     let mut inset_px = vec![0.0; cameras.len()];
     let mut results: Vec<LinkResult> = Vec::new();
+    // The insets the kept results were tracked with (the last round's update is not applied).
+    let mut applied_px = inset_px.clone();
     for round in 0..MAX_INSET_ROUNDS {
+        applied_px.clone_from(&inset_px);
         results = (0..n_links)
             .into_par_iter()
             .map(|l| {
@@ -1978,7 +2059,7 @@ pub fn track_take(
     Ok(Tracking {
         corner_inset_px: cameras
             .iter()
-            .zip(&inset_px)
+            .zip(&applied_px)
             .map(|(c, i)| (c.name.clone(), *i))
             .collect(),
         reference,
@@ -2145,6 +2226,17 @@ mod tests {
         .unwrap()
     }
 
+    /// Standard normal samples (Box–Muller), seeded.
+    fn normal_samples(seed: u64) -> impl FnMut() -> f64 {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        move || {
+            let u1: f64 = rand::Rng::random::<f64>(&mut rng).max(1e-300);
+            let u2: f64 = rand::Rng::random(&mut rng);
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        }
+    }
+
     #[test]
     fn projection_jacobian_matches_finite_differences() {
         let k = camera();
@@ -2211,7 +2303,6 @@ mod tests {
     /// pins the pose worse than two.
     #[test]
     fn pose_sigma_per_px_matches_the_scatter_of_noisy_refits() {
-        use rand::SeedableRng;
         let k = camera();
         let truth = Isometry3::from_parts(
             Translation3::new(0.1, -0.05, 1.5),
@@ -2245,12 +2336,7 @@ mod tests {
             one.translation_m > 1.5 * sigma.translation_m,
             "{one:?} vs {sigma:?}"
         );
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let mut gauss = || {
-            let u1: f64 = rand::Rng::random::<f64>(&mut rng).max(1e-300);
-            let u2: f64 = rand::Rng::random(&mut rng);
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        };
+        let mut gauss = normal_samples(7);
         let noise_px = 0.3;
         let (mut rot2, mut trans2) = (0.0, 0.0);
         let runs = 300;
@@ -2344,6 +2430,88 @@ mod tests {
         // Two agreeing views are chance, whatever their share.
         let few = &samples[..8];
         assert!(!consensus(few).unwrap().ties(few.len()));
+    }
+
+    /// A marker seen nearly face-on by one camera: its two planar solutions explain the corners
+    /// about equally well, and the noise favours one or the other from frame set to frame set.
+    /// The pose pass (its frame sets fitted in parallel) keeps the pose nearest the one chosen
+    /// for the frame set before, so the link does not flip back and forth.
+    #[test]
+    fn a_face_on_markers_planar_flip_is_settled_by_the_frame_set_before() {
+        let k = camera();
+        let cameras = [ColourCamera {
+            name: "cam0".into(),
+            intrinsics: k,
+            camera_from_rig: Isometry3::identity(),
+        }];
+        let (k_mat, dist) = cv_camera(&k).unwrap();
+        let side_m = 0.05;
+        let mut gauss = normal_samples(11);
+        let n = 60;
+        let mut frames = Vec::new();
+        let mut ambiguous = 0;
+        for f in 0..n {
+            // 1.5 m away (30 px), turning slowly about the vertical, 8-14° off face-on.
+            let turn = (8.0 + 6.0 * (f as f64 / n as f64)).to_radians();
+            let truth = Isometry3::from_parts(
+                Translation3::new(0.05, 0.02, 1.5),
+                UnitQuaternion::from_euler_angles(0.1, turn, 0.0),
+            );
+            let corners_px = marker_corners_m(side_m).map(|p| {
+                let q = k.project(&(truth * p)).unwrap();
+                Point2::new(q.x + 0.15 * gauss(), q.y + 0.15 * gauss())
+            });
+            let solutions = planar_solutions(&k_mat, &dist, side_m, &corners_px).unwrap();
+            let flipped_first = pose_distance(&solutions[0].0, &truth).0 > 12f64.to_radians();
+            if solutions.len() == 2 && flipped_first {
+                ambiguous += 1;
+            }
+            frames.push(vec![Observation {
+                camera: 0,
+                marker: 7,
+                offset_s: 0.0,
+                corners_px,
+                refined: false,
+                solutions,
+            }]);
+        }
+        // The noise does make the flip the better explanation in some frame sets.
+        assert!(
+            ambiguous >= 5,
+            "{ambiguous} of {n} frame sets favour the flip"
+        );
+        let input = LinkInput {
+            name: "door",
+            markers: vec![(7, side_m)],
+            frames,
+            times_s: (0..n).map(|f| f as f64 / 15.0).collect(),
+            cameras: &cameras,
+            max_px: 2.0,
+        };
+        let constellation = BTreeMap::from([(7, Isometry3::identity())]);
+        let mut previous = vec![None; n];
+        for _ in 0..2 {
+            // The first pass from the frame sets alone, the second from the first's poses too.
+            let (fits, _, _, _) = pose_pass(
+                &input,
+                &constellation,
+                &vec![Velocity::zeros(); n],
+                &previous,
+                input.max_px,
+                true,
+            );
+            // Whichever solution the first frame set's views favour, the link keeps it (one
+            // marker in one camera cannot tell them apart); the noise never flips it.
+            let jumps = fits
+                .windows(2)
+                .filter(|w| {
+                    let (a, b) = (w[0].as_ref().unwrap().x, w[1].as_ref().unwrap().x);
+                    pose_distance(&a, &b).0 > 12f64.to_radians()
+                })
+                .count();
+            assert!(jumps <= 1, "{jumps} jumps of over 12° between frame sets");
+            previous = fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect();
+        }
     }
 }
 

@@ -42,6 +42,10 @@ pub struct AnnotateArgs {
     /// Seed (rig seed 2, as the demo's).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Runs of each, taken in turn (detection, annotation, detection, ...); the table gives
+    /// the medians, so a moment of load on a shared machine does not decide it.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    pub repeat: u32,
     /// Print the figures as JSON on standard output.
     #[arg(long)]
     pub json: bool,
@@ -127,10 +131,18 @@ pub fn run(bench: &Bench) -> anyhow::Result<ExitCode> {
     }
 }
 
+/// The median of some figures (the upper one of an even count's middle two).
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
 #[derive(Debug, Serialize)]
 struct AnnotateBench {
     frame_sets: usize,
     cameras: usize,
+    /// Runs of each; the rates are their medians, the ratio the median of the run pairs'.
+    runs: u32,
     detect_sets_per_s: f64,
     annotate_sets_per_s: f64,
     ratio_to_detection: f64,
@@ -159,21 +171,43 @@ fn annotate(args: &AnnotateArgs) -> anyhow::Result<ExitCode> {
         .find(|p| p.to_string_lossy().ends_with(".object.yaml"))
         .context("the take's object description")?;
     let object = pokenet_capture::ObjectDescription::load(&object_file)?;
-    let start = Instant::now();
-    let sets = pokenet_annotate::detect_only(&take, &rig, &object)?;
-    let detect_s = start.elapsed().as_secs_f64();
-    let start = Instant::now();
-    let labelled = pokenet_annotate::annotate_take(
-        &report.recording,
-        None,
-        &rig,
-        &object_file,
-        &object,
-        &pokenet_annotate::AnnotateOptions::default(),
-        &|_, _| {},
+    let mut detect_s = Vec::new();
+    let mut annotate_s = Vec::new();
+    let mut sets = 0;
+    let bar = progress::bar(
+        u64::from(args.repeat),
+        "bench annotate: detect, annotate",
+        "runs",
+        args.json,
     );
-    let annotate_s = start.elapsed().as_secs_f64();
-    labelled.context("annotating the benchmark take")?;
+    for _ in 0..args.repeat {
+        let start = Instant::now();
+        sets = pokenet_annotate::detect_only(&take, &rig, &object)?;
+        detect_s.push(start.elapsed().as_secs_f64());
+        let start = Instant::now();
+        let labelled = pokenet_annotate::annotate_take(
+            &report.recording,
+            None,
+            &rig,
+            &object_file,
+            &object,
+            &pokenet_annotate::AnnotateOptions::default(),
+            &|_, _| {},
+        );
+        annotate_s.push(start.elapsed().as_secs_f64());
+        labelled.context("annotating the benchmark take")?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    // The ratio of each run pair taken back to back, then their median: the load on a shared
+    // machine drifts less within a pair than across the runs.
+    let mut ratios: Vec<f64> = detect_s
+        .iter()
+        .zip(&annotate_s)
+        .map(|(d, a)| d / a)
+        .collect();
+    let ratio_to_detection = median(&mut ratios);
+    let (detect_s, annotate_s) = (median(&mut detect_s), median(&mut annotate_s));
     let cameras = rig
         .cameras
         .iter()
@@ -182,9 +216,10 @@ fn annotate(args: &AnnotateArgs) -> anyhow::Result<ExitCode> {
     let b = AnnotateBench {
         frame_sets: sets,
         cameras,
+        runs: args.repeat,
         detect_sets_per_s: sets as f64 / detect_s,
         annotate_sets_per_s: sets as f64 / annotate_s,
-        ratio_to_detection: detect_s / annotate_s,
+        ratio_to_detection,
         real_time_factor_at_30fps: sets as f64 / annotate_s / 30.0,
     };
     if args.json {
@@ -192,11 +227,13 @@ fn annotate(args: &AnnotateArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let mut text = format!(
-        "annotation, {} CPUs, {} frame sets of {cameras} × {}×{} mono8 at 30 fps ({category})\n",
+        "annotation, {} CPUs, {} frame sets of {cameras} × {}×{} mono8 at 30 fps ({category}), \
+         median of {} runs each\n",
         std::thread::available_parallelism().map_or(1, usize::from),
         b.frame_sets,
         config.rig.color_size[0],
-        config.rig.color_size[1]
+        config.rig.color_size[1],
+        b.runs
     );
     text += &table(
         &["RUN", "SETS/S", "VS_DETECTION", "REAL_TIME_X", "GOAL"],
