@@ -1209,7 +1209,7 @@ fn pose_pass(
     // Per frame set, in parallel: its terms and the fits from the starts its own views and the
     // last pass give. The prior, the pose chosen for the frame set before, is known only in
     // order; where it makes a start of its own, that fit is made below.
-    let prepared: Vec<Option<PreparedFrame>> = input
+    let mut prepared: Vec<Option<PreparedFrame>> = input
         .frames
         .par_iter()
         .enumerate()
@@ -1246,7 +1246,7 @@ fn pose_pass(
             })
         })
         .collect();
-    for (f, (observations, frame)) in input.frames.iter().zip(&prepared).enumerate() {
+    for (f, (observations, frame)) in input.frames.iter().zip(&mut prepared).enumerate() {
         let Some(frame) = frame else {
             fits.push(None);
             continue;
@@ -1268,10 +1268,13 @@ fn pose_pass(
         };
         let mut results: Vec<Fit> = starts
             .iter()
-            .filter_map(|x| match frame.fits.iter().find(|(y, _)| same_pose(x, y)) {
-                Some((_, fit)) => fit.clone(),
-                None => robust_fit(x, terms, max_px),
-            })
+            .filter_map(
+                |x| match frame.fits.iter_mut().find(|(y, _)| same_pose(x, y)) {
+                    // The starts are distinct: each fit made above serves one of them at most.
+                    Some((_, fit)) => fit.take(),
+                    None => robust_fit(x, terms, max_px),
+                },
+            )
             .collect();
         // Most views kept, then lowest RMS.
         results.sort_by(|a, b| {
