@@ -1,7 +1,7 @@
 //! One take from recording to labels: tracking, the kinematic tree, a joint per movable link,
 //! and the labels with their QA.
 
-use std::io::Read;
+use std::io::BufReader;
 use std::path::Path;
 
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -75,17 +75,9 @@ pub fn sha256_file(path: &Path) -> Result<String, AnnotateError> {
         path: path.to_owned(),
         source,
     };
-    let mut file = std::fs::File::open(path).map_err(read_error)?;
+    let file = std::fs::File::open(path).map_err(read_error)?;
     let mut hasher = Sha256::new();
-    let mut block = vec![0u8; 1 << 20];
-    loop {
-        match file.read(&mut block) {
-            Ok(0) => break,
-            Ok(n) => hasher.update(&block[..n]),
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(read_error(e)),
-        }
-    }
+    std::io::copy(&mut BufReader::with_capacity(1 << 20, file), &mut hasher).map_err(read_error)?;
     Ok(format!("{:x}", hasher.finalize()))
 }
 
@@ -337,34 +329,12 @@ pub fn annotate_take(
 ) -> Result<TakeAnnotation, AnnotateError> {
     // The recording's checksum is read on a thread of its own while the markers are detected,
     // in the time the detection leaves the cores idle (`pokenet bench annotate`'s take: 0.14 s
-    // of hashing beside 2 s of detection on 2 cores).
-    std::thread::scope(|scope| {
-        let recording_sha256 = scope.spawn(|| sha256_file(recording));
-        annotate_take_with(
-            recording,
-            rig_file,
-            rig,
-            object_file,
-            object,
-            options,
-            progress,
-            recording_sha256,
-        )
-    })
-}
-
-/// [`annotate_take`] with the recording's checksum still being computed.
-#[allow(clippy::too_many_arguments)]
-fn annotate_take_with(
-    recording: &Path,
-    rig_file: Option<&Path>,
-    rig: &Rig,
-    object_file: &Path,
-    object: &ObjectDescription,
-    options: &AnnotateOptions,
-    progress: &dyn Fn(usize, usize),
-    recording_sha256: std::thread::ScopedJoinHandle<'_, Result<String, AnnotateError>>,
-) -> Result<TakeAnnotation, AnnotateError> {
+    // of hashing beside 2 s of detection on 2 cores). Where the take fails first, the thread
+    // finishes on its own and its result is dropped.
+    let recording_sha256 = {
+        let recording = recording.to_owned();
+        std::thread::spawn(move || sha256_file(&recording))
+    };
     let take = Take::open(recording).map_err(|e| AnnotateError::Take {
         path: recording.to_owned(),
         reason: e.to_string(),
