@@ -90,6 +90,7 @@ mod qa;
 mod stitch;
 mod track;
 mod tracking;
+mod windows;
 
 pub use edges::CameraResponse;
 pub use error::AnnotateError;

@@ -7,9 +7,20 @@
 //! compares what it saw with the description (unknown ids, ids never seen).
 //!
 //! # Method
-//! 1. **Detection** per frame set and colour camera (in parallel, frame sets pulled from the
-//!    reader as workers free up): `OpenCV`'s `ArUco` detector with sub-pixel corner refinement
-//!    (`CORNER_REFINE_SUBPIX`, a 7×7 window so small markers' corners are not pulled inwards).
+//! 1. **Detection** per frame set and colour camera: `OpenCV`'s `ArUco` detector, then its
+//!    sub-pixel corner refinement (`cornerSubPix` as `CORNER_REFINE_SUBPIX` runs it, with a
+//!    7×7 window so small markers' corners are not pulled inwards) on the whole image. Each
+//!    camera's frames are searched in order on a thread of their own (the reader on another):
+//!    every `k`-th frame ([`TrackOptions::full_frame_every`], 4) whole, the others only in
+//!    windows around where each marker seen so far was last seen and where its velocity takes
+//!    it; a marker that appears is then looked for backwards, up to 32 frames, in the frames
+//!    not yet searched for it where it would be, and at the end, where it was first found,
+//!    in every earlier frame searched in windows only (reading the take again as far as such
+//!    frames go). A marker found in a window is found with the same id and the same corners,
+//!    bit for bit, as in the whole frame: the windows keep 16 px beyond the reach of the
+//!    detector's adaptive thresholds, and one found nearer a window's edge is looked for again
+//!    in a window centred on it. So a marker is missed only where it outruns its window while
+//!    it is not found in the frames around (a lid swinging shut behind the hand).
 //!    Markers whose shortest side is under [`TrackOptions::min_marker_px`] are dropped.
 //! 2. **Planar solutions**: per detected marker both poses of `solvePnPGeneric` with
 //!    `SOLVEPNP_IPPE_SQUARE` (through the camera's lens model), with their reprojection errors.
@@ -57,8 +68,9 @@
 //! - **Frames** ([`Tracking::frames`]) are the frame sets the reader yielded, in order; a frame
 //!   set's time is its reference frame's timestamp.
 
+use std::collections::VecDeque;
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::mpsc;
+use std::sync::{Arc, mpsc};
 
 use nalgebra::{
     Isometry3, Matrix2x3, Matrix3, Matrix6, Point2, Point3, Translation3, UnitQuaternion, Vector3,
@@ -67,8 +79,8 @@ use nalgebra::{
 use opencv::core::{Mat, Point2d, Point2f, Point3d, Ptr, Vector};
 use opencv::prelude::*;
 use pokenet_capture::{
-    ArucoDictionary, CaptureError, FrameImage, META_CALIBRATED, NOMINAL_RIG_ID, ObjectDescription,
-    SyncOptions, Take, rgb_to_luma,
+    ArucoDictionary, CaptureError, FrameImage, FrameSet, FrameSets, META_CALIBRATED,
+    NOMINAL_RIG_ID, ObjectDescription, SyncOptions, Take, rgb_to_luma,
 };
 use pokenet_geom::frame::{Camera, Link, Marker};
 use pokenet_geom::{CameraIntrinsics, Rig, StreamKind, Transform};
@@ -77,6 +89,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::AnnotateError;
 use crate::edges::{CameraResponse, EdgeRefiner, Grey};
+use crate::windows::{PixelWindow, merged, window_for};
 
 /// Settings of [`track_take`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -103,6 +116,12 @@ pub struct TrackOptions {
     pub edge_refinement: bool,
     /// The colour cameras' transfer function, which the edge refinement undoes.
     pub camera_response: CameraResponse,
+    /// Each camera's whole frame is searched for markers every this many frame sets; in
+    /// between only windows around where the markers seen so far were and are heading, and a
+    /// marker that appears is looked for back to where it first showed (step 1 of the module
+    /// docs: the same corners, bit for bit). 1 searches every frame whole, as
+    /// [`detect_only`] does, with the frame sets in parallel.
+    pub full_frame_every: usize,
 }
 
 impl Default for TrackOptions {
@@ -113,6 +132,7 @@ impl Default for TrackOptions {
             reference: None,
             edge_refinement: false,
             camera_response: CameraResponse::Srgb,
+            full_frame_every: 4,
         }
     }
 }
@@ -278,6 +298,8 @@ struct Detected {
 struct CameraView {
     timestamp_ns: u64,
     markers: Vec<Detected>,
+    /// Whether the whole frame was searched (else windows only).
+    searched_whole: bool,
 }
 
 /// The detections of one frame set, per colour stream (in the order of the stream list given).
@@ -296,15 +318,30 @@ fn cv(action: &'static str) -> impl Fn(opencv::Error) -> AnnotateError {
 struct MarkerDetector {
     dictionary: Ptr<opencv::aruco::Dictionary>,
     params: Ptr<opencv::aruco::DetectorParameters>,
+    /// `OpenCV`'s perimeter limits as fractions of the whole frame's longer side.
+    perimeter_rates: (f64, f64),
     /// Re-measures corners from the edges; `None` keeps `OpenCV`'s.
     edges: Option<EdgeRefiner>,
 }
 
-/// How [`detect_take`] refines corners.
+/// How [`detect_take`] detects and refines corners.
 #[derive(Debug, Clone, Copy)]
 struct Refinement {
     edges: bool,
     response: CameraResponse,
+    /// Every this many frames a camera's whole frame is searched; in between, windows around
+    /// the markers seen so far ([`TrackOptions::full_frame_every`]). 1: every frame whole.
+    full_frame_every: usize,
+}
+
+/// Where [`MarkerDetector::detect`] looks.
+#[derive(Debug, Clone, Copy)]
+enum Search<'a> {
+    /// The whole frame.
+    Frame,
+    /// Only these windows (disjoint), keeping only markers that keep clear of their inner
+    /// edges ([`PixelWindow::holds`]).
+    Windows(&'a [PixelWindow]),
 }
 
 impl MarkerDetector {
@@ -316,25 +353,34 @@ impl MarkerDetector {
             .map_err(cv("loading the marker dictionary"))?;
         let mut params = opencv::aruco::DetectorParameters::create()
             .map_err(cv("creating the marker detector"))?;
-        params.set_corner_refinement_method(opencv::aruco::CORNER_REFINE_SUBPIX);
+        // The detector's own sub-pixel step (`CORNER_REFINE_SUBPIX`) is run by `detect` on
+        // the whole frame, so that a marker found in a window gets the same corners.
+        params.set_corner_refinement_method(opencv::aruco::CORNER_REFINE_NONE);
         // A 7×7 window: OpenCV's default (half-size 5) reaches past the black border of markers
         // smaller than ~36 px and biases their corners inwards.
         params.set_corner_refinement_win_size(3);
+        let perimeter_rates = (
+            params.min_marker_perimeter_rate(),
+            params.max_marker_perimeter_rate(),
+        );
         Ok(Self {
             dictionary,
             params,
+            perimeter_rates,
             edges,
         })
     }
 
-    /// The markers in `image`; `intrinsics` (the camera's, when known) lets the edge
-    /// refinement fit straight lines in undistorted coordinates.
+    /// The markers in `image` found by `search`, by id; `intrinsics` (the camera's, when
+    /// known) lets the edge refinement fit straight lines in undistorted coordinates.
     fn detect(
-        &self,
+        &mut self,
         image: &FrameImage,
         intrinsics: Option<&CameraIntrinsics>,
+        search: Search<'_>,
     ) -> Result<Vec<Detected>, AnnotateError> {
         let (width, height) = image.size();
+        let (width, height) = (width as usize, height as usize);
         let luma;
         let grey: &[u8] = match image {
             FrameImage::Mono8 { data, .. } => data,
@@ -344,41 +390,55 @@ impl MarkerDetector {
             }
             FrameImage::Depth16 { .. } => return Ok(Vec::new()),
         };
-        let (Ok(rows), Ok(cols)) = (i32::try_from(height), i32::try_from(width)) else {
-            return Ok(Vec::new());
-        };
-        if grey.len() != width as usize * height as usize || grey.is_empty() {
+        if grey.len() != width * height || grey.is_empty() {
             return Ok(Vec::new());
         }
-        let mat =
-            Mat::new_rows_cols_with_data(rows, cols, grey).map_err(cv("wrapping an image"))?;
-        let mut corners: Vector<Vector<Point2f>> = Vector::new();
-        let mut ids: Vector<i32> = Vector::new();
-        let mut rejected: Vector<Vector<Point2f>> = Vector::new();
-        opencv::aruco::detect_markers(
-            &mat,
-            &self.dictionary,
-            &mut corners,
-            &mut ids,
-            &self.params,
-            &mut rejected,
-        )
-        .map_err(cv("detecting markers"))?;
-        let mut out = Vec::with_capacity(ids.len());
-        for (id, c) in ids.iter().zip(corners.iter()) {
-            let (Ok(id), 4) = (u32::try_from(id), c.len()) else {
-                continue;
-            };
-            let mut corners_px = [Point2::origin(); 4];
-            for (k, p) in c.iter().enumerate() {
-                corners_px[k] = Point2::new(f64::from(p.x), f64::from(p.y));
+        let whole = PixelWindow {
+            x0: 0,
+            y0: 0,
+            x1: width,
+            y1: height,
+        };
+        let mut found: Vec<(u32, [Point2<f64>; 4])> = Vec::new();
+        let mut cut_off = Vec::new();
+        match search {
+            Search::Frame => {
+                self.detect_in(grey, width, &whole, &whole, &mut found, &mut cut_off)?;
             }
+            Search::Windows(windows) => {
+                for w in windows {
+                    self.detect_in(grey, width, w, &whole, &mut found, &mut cut_off)?;
+                }
+                // A marker too near a window's edge to trust is looked for again in a window
+                // centred on it.
+                cut_off.retain(|(id, _)| !found.iter().any(|(f, _)| f == id));
+                let again: Vec<PixelWindow> = cut_off
+                    .iter()
+                    .filter_map(|(_, c)| window_for(c, None, width, height))
+                    .collect();
+                let mut more = Vec::new();
+                for w in merged(again) {
+                    self.detect_in(grey, width, &w, &whole, &mut more, &mut Vec::new())?;
+                }
+                for m in more {
+                    if !found.iter().any(|(f, _)| *f == m.0) {
+                        found.push(m);
+                    }
+                }
+            }
+        }
+        // Disjoint windows find a marker once; a stable sort keeps repeated ids in the order
+        // the detector gave them.
+        found.sort_by_key(|(id, _)| *id);
+        self.refine_subpixel(grey, width, height, &mut found)?;
+        let mut out = Vec::with_capacity(found.len());
+        for (id, mut corners_px) in found {
             let mut refined = false;
             if let Some(edges) = &self.edges {
                 let grey = Grey {
                     data: grey,
-                    width: width as usize,
-                    height: height as usize,
+                    width,
+                    height,
                 };
                 if let Some(r) = edges.refine(grey, &corners_px, intrinsics) {
                     corners_px = r;
@@ -392,6 +452,117 @@ impl MarkerDetector {
             });
         }
         Ok(out)
+    }
+
+    /// `OpenCV`'s sub-pixel corner refinement of the detector's `CORNER_REFINE_SUBPIX` (same
+    /// window, iterations and accuracy, marker by marker) on the whole `width` × `height`
+    /// image `grey`: where the corners were found (a window or the whole frame) cannot change
+    /// them. A corner where `cornerSubPix` fails keeps the detector's pixel.
+    fn refine_subpixel(
+        &self,
+        grey: &[u8],
+        width: usize,
+        height: usize,
+        found: &mut [(u32, [Point2<f64>; 4])],
+    ) -> Result<(), AnnotateError> {
+        if found.is_empty() {
+            return Ok(());
+        }
+        let (Ok(rows), Ok(cols)) = (i32::try_from(height), i32::try_from(width)) else {
+            return Ok(());
+        };
+        let mat =
+            Mat::new_rows_cols_with_data(rows, cols, grey).map_err(cv("wrapping an image"))?;
+        let win = self.params.corner_refinement_win_size();
+        let criteria = opencv::core::TermCriteria::new(
+            opencv::core::TermCriteria_MAX_ITER + opencv::core::TermCriteria_EPS,
+            self.params.corner_refinement_max_iterations(),
+            self.params.corner_refinement_min_accuracy(),
+        )
+        .map_err(cv("refining marker corners"))?;
+        for (_, corners_px) in found.iter_mut() {
+            // The detector's corners are whole pixels: exact in f32.
+            let mut points: Vector<Point2f> = corners_px
+                .iter()
+                .map(|p| Point2f::new(p.x as f32, p.y as f32))
+                .collect();
+            opencv::imgproc::corner_sub_pix(
+                &mat,
+                &mut points,
+                opencv::core::Size::new(win, win),
+                opencv::core::Size::new(-1, -1),
+                criteria,
+            )
+            .map_err(cv("refining marker corners"))?;
+            for (c, p) in corners_px.iter_mut().zip(points.iter()) {
+                *c = Point2::new(f64::from(p.x), f64::from(p.y));
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs `OpenCV`'s detector on the window `w` of the `width`-wide image `grey` (all of
+    /// it: `whole`) and appends what it finds, in whole-image pixels, to `found`, or to
+    /// `cut_off` where the window's edge is too near to be sure of it.
+    fn detect_in(
+        &mut self,
+        grey: &[u8],
+        width: usize,
+        w: &PixelWindow,
+        whole: &PixelWindow,
+        found: &mut Vec<(u32, [Point2<f64>; 4])>,
+        cut_off: &mut Vec<(u32, [Point2<f64>; 4])>,
+    ) -> Result<(), AnnotateError> {
+        let (Ok(rows), Ok(cols)) = (i32::try_from(w.height()), i32::try_from(w.width())) else {
+            return Ok(());
+        };
+        let copy: Vec<u8>;
+        let pixels: &[u8] = if w == whole {
+            grey
+        } else {
+            copy = (w.y0..w.y1)
+                .flat_map(|y| &grey[y * width + w.x0..y * width + w.x1])
+                .copied()
+                .collect();
+            &copy
+        };
+        let mat =
+            Mat::new_rows_cols_with_data(rows, cols, pixels).map_err(cv("wrapping an image"))?;
+        // OpenCV scales its perimeter limits by the image's longer side: keep the whole
+        // frame's limits in pixels.
+        let scale = whole.width().max(whole.height()) as f64 / w.width().max(w.height()) as f64;
+        self.params
+            .set_min_marker_perimeter_rate(self.perimeter_rates.0 * scale);
+        self.params
+            .set_max_marker_perimeter_rate(self.perimeter_rates.1 * scale);
+        let mut corners: Vector<Vector<Point2f>> = Vector::new();
+        let mut ids: Vector<i32> = Vector::new();
+        let mut rejected: Vector<Vector<Point2f>> = Vector::new();
+        opencv::aruco::detect_markers(
+            &mat,
+            &self.dictionary,
+            &mut corners,
+            &mut ids,
+            &self.params,
+            &mut rejected,
+        )
+        .map_err(cv("detecting markers"))?;
+        for (id, c) in ids.iter().zip(corners.iter()) {
+            let (Ok(id), 4) = (u32::try_from(id), c.len()) else {
+                continue;
+            };
+            let mut corners_px = [Point2::origin(); 4];
+            for (k, p) in c.iter().enumerate() {
+                corners_px[k] =
+                    Point2::new(f64::from(p.x) + w.x0 as f64, f64::from(p.y) + w.y0 as f64);
+            }
+            if w.holds(&corners_px, whole.x1, whole.y1) {
+                found.push((id, corners_px));
+            } else {
+                cut_off.push((id, corners_px));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -421,43 +592,159 @@ fn detect_take(
     let mut first_error = None;
     let mut truncated = None;
     std::thread::scope(|scope| {
-        scope.spawn(move || {
-            sets.par_bridge()
-                .map_init(
-                    || MarkerDetector::new(dictionary, refinement),
-                    |detector, set| -> Result<SetDetections, AnnotateError> {
-                        let set = set?;
-                        let detector = detector.as_ref().map_err(|e| AnnotateError::OpenCv {
-                            action: "creating the marker detector",
-                            source: opencv::Error::new(opencv::core::StsError, e.to_string()),
-                        })?;
-                        let mut cameras = Vec::with_capacity(streams.len());
-                        for (s, name) in streams.iter().enumerate() {
-                            cameras.push(match set.frames.get(name) {
-                                Some(frame) if frame.kind == StreamKind::Color => {
-                                    Some(CameraView {
-                                        timestamp_ns: frame.timestamp_ns,
-                                        markers: detector.detect(
-                                            &frame.image,
-                                            intrinsics.get(s).and_then(Option::as_ref),
-                                        )?,
-                                    })
-                                }
-                                _ => None,
-                            });
+        if refinement.full_frame_every <= 1 {
+            // Every frame whole: the frame sets in parallel.
+            scope.spawn(move || {
+                sets.par_bridge()
+                    .map_init(
+                        || MarkerDetector::new(dictionary, refinement),
+                        |detector, set| -> Result<SetDetections, AnnotateError> {
+                            let set = set?;
+                            let detector =
+                                detector.as_mut().map_err(|e| AnnotateError::OpenCv {
+                                    action: "creating the marker detector",
+                                    source: opencv::Error::new(
+                                        opencv::core::StsError,
+                                        e.to_string(),
+                                    ),
+                                })?;
+                            let mut cameras = Vec::with_capacity(streams.len());
+                            for (s, name) in streams.iter().enumerate() {
+                                let intrinsics = intrinsics.get(s).and_then(Option::as_ref);
+                                cameras.push(match set.frames.get(name) {
+                                    Some(frame) if frame.kind == StreamKind::Color => {
+                                        Some(CameraView {
+                                            timestamp_ns: frame.timestamp_ns,
+                                            markers: detector.detect(
+                                                &frame.image,
+                                                intrinsics,
+                                                Search::Frame,
+                                            )?,
+                                            searched_whole: true,
+                                        })
+                                    }
+                                    _ => None,
+                                });
+                            }
+                            Ok(SetDetections {
+                                index: set.index,
+                                timestamp_ns: set.reference_timestamp_ns,
+                                cameras,
+                            })
+                        },
+                    )
+                    .for_each_with(tx, |tx, r| {
+                        // The receiver lives until every sender is gone.
+                        let _ = tx.send(r);
+                    });
+            });
+        } else {
+            // Windows between whole frames: each camera's frames in order on a thread of its
+            // own, the reader on another.
+            let mut camera_tx = Vec::with_capacity(streams.len());
+            let (found_tx, found_rx) = mpsc::channel::<Result<StreamFound, AnnotateError>>();
+            for (s, name) in streams.iter().enumerate() {
+                let (set_tx, set_rx) = mpsc::sync_channel::<Arc<FrameSet>>(4);
+                camera_tx.push(set_tx);
+                let found_tx = found_tx.clone();
+                let intrinsics = intrinsics.get(s).and_then(Option::as_ref);
+                scope.spawn(move || {
+                    let mut detector = match MarkerDetector::new(dictionary, refinement) {
+                        Ok(d) => d,
+                        Err(e) => {
+                            let _ = found_tx.send(Err(e));
+                            return;
                         }
-                        Ok(SetDetections {
-                            index: set.index,
-                            timestamp_ns: set.reference_timestamp_ns,
-                            cameras,
-                        })
-                    },
-                )
-                .for_each_with(tx, |tx, r| {
-                    // The receiver lives until every sender is gone.
-                    let _ = tx.send(r);
+                    };
+                    let mut stream = StreamSearch::new(refinement.full_frame_every);
+                    for set in set_rx {
+                        match stream.push(&mut detector, set, name, intrinsics) {
+                            Ok(done) => {
+                                for d in done {
+                                    let _ = found_tx.send(Ok((s, d)));
+                                }
+                            }
+                            Err(e) => {
+                                let _ = found_tx.send(Err(e));
+                                return;
+                            }
+                        }
+                    }
+                    for d in stream.finish() {
+                        let _ = found_tx.send(Ok((s, d)));
+                    }
                 });
-        });
+            }
+            drop(found_tx);
+            let n_streams = streams.len();
+            scope.spawn(move || {
+                // The reader: every frame set to every camera's thread, in order.
+                // Set index → its reference timestamp, the views so far and how many there are.
+                let mut pending: BTreeMap<usize, (u64, Vec<Option<CameraView>>, usize)> =
+                    BTreeMap::new();
+                let mut found_rx = Some(found_rx);
+                let collect =
+                    |pending: &mut BTreeMap<usize, (u64, Vec<_>, usize)>,
+                     r: Result<StreamFound, AnnotateError>,
+                     tx: &mpsc::Sender<Result<SetDetections, AnnotateError>>| {
+                        let (s, (index, view)) = match r {
+                            Ok(r) => r,
+                            Err(e) => {
+                                let _ = tx.send(Err(e));
+                                return;
+                            }
+                        };
+                        let Some(entry) = pending.get_mut(&index) else {
+                            return;
+                        };
+                        entry.1[s] = view;
+                        entry.2 += 1;
+                        if entry.2 == n_streams
+                            && let Some((timestamp_ns, cameras, _)) = pending.remove(&index)
+                        {
+                            let _ = tx.send(Ok(SetDetections {
+                                index,
+                                timestamp_ns,
+                                cameras,
+                            }));
+                        }
+                    };
+                for set in sets {
+                    match set {
+                        Ok(set) => {
+                            let set = Arc::new(set);
+                            if n_streams == 0 {
+                                let _ = tx.send(Ok(SetDetections {
+                                    index: set.index,
+                                    timestamp_ns: set.reference_timestamp_ns,
+                                    cameras: Vec::new(),
+                                }));
+                                continue;
+                            }
+                            let views = vec![None; n_streams];
+                            pending.insert(set.index, (set.reference_timestamp_ns, views, 0));
+                            for c in &camera_tx {
+                                let _ = c.send(Arc::clone(&set));
+                            }
+                        }
+                        Err(e) => {
+                            let _ = tx.send(Err(e.into()));
+                        }
+                    }
+                    if let Some(rx) = &found_rx {
+                        for r in rx.try_iter() {
+                            collect(&mut pending, r, &tx);
+                        }
+                    }
+                }
+                drop(camera_tx);
+                if let Some(rx) = found_rx.take() {
+                    for r in rx {
+                        collect(&mut pending, r, &tx);
+                    }
+                }
+            });
+        }
         for r in rx {
             match r {
                 Ok(set) => {
@@ -482,7 +769,311 @@ fn detect_take(
         return Err(e);
     }
     results.sort_by_key(|s| s.index);
+    if refinement.full_frame_every > 1 {
+        let again = take.frame_sets(&SyncOptions {
+            reference: reference.map(str::to_owned),
+            ..SyncOptions::default()
+        })?;
+        let mut detector = MarkerDetector::new(dictionary, refinement)?;
+        search_before_first(again, streams, intrinsics, &mut detector, &mut results)?;
+    }
     Ok((results, truncated))
+}
+
+/// Where a marker was first found: its position in the detections and its corners there.
+type FirstSeen = (usize, [Point2<f64>; 4]);
+
+/// Looks for every marker, where it was first found, in the frames before that were searched
+/// in windows only and lack it (beyond [`StreamSearch`]'s look-back: a marker the detector
+/// finds only now and then, first in a frame searched in windows). Reads the take (`sets`)
+/// again only as far as such frames go.
+fn search_before_first(
+    sets: FrameSets,
+    streams: &[String],
+    intrinsics: &[Option<CameraIntrinsics>],
+    detector: &mut MarkerDetector,
+    results: &mut [SetDetections],
+) -> Result<(), AnnotateError> {
+    // Per stream, each marker's first position in `results` and corners there.
+    let mut first: Vec<BTreeMap<u32, FirstSeen>> = vec![BTreeMap::new(); streams.len()];
+    for (p, set) in results.iter().enumerate() {
+        for (s, view) in set.cameras.iter().enumerate() {
+            for m in view.iter().flat_map(|v| &v.markers) {
+                first[s].entry(m.id).or_insert((p, m.corners_px));
+            }
+        }
+    }
+    // Where there is something to look for: a frame searched in windows before a marker's first.
+    let unsearched_before = |p: usize, s: usize| {
+        results[..p]
+            .iter()
+            .any(|set| set.cameras[s].as_ref().is_some_and(|v| !v.searched_whole))
+    };
+    let Some(last) = first
+        .iter()
+        .enumerate()
+        .flat_map(|(s, f)| f.values().map(move |(p, _)| (s, *p)))
+        .filter(|(s, p)| unsearched_before(*p, *s))
+        .map(|(_, p)| results[p].index)
+        .max()
+    else {
+        return Ok(());
+    };
+    for set in sets {
+        let set = set?;
+        if set.index >= last {
+            break;
+        }
+        let Ok(p) = results.binary_search_by_key(&set.index, |r| r.index) else {
+            continue;
+        };
+        for (s, name) in streams.iter().enumerate() {
+            let Some(view) = results[p].cameras[s].as_mut() else {
+                continue;
+            };
+            let Some(frame) = set.frames.get(name).filter(|f| f.kind == StreamKind::Color) else {
+                continue;
+            };
+            if view.searched_whole {
+                continue;
+            }
+            let (width, height) = frame.image.size();
+            let (width, height) = (width as usize, height as usize);
+            let wanted: Vec<(u32, PixelWindow)> = first[s]
+                .iter()
+                .filter(|(id, (q, _))| p < *q && !view.markers.iter().any(|m| m.id == **id))
+                .filter_map(|(id, (_, c))| Some((*id, window_for(c, None, width, height)?)))
+                .collect();
+            if wanted.is_empty() {
+                continue;
+            }
+            let windows = merged(wanted.iter().map(|(_, w)| *w).collect());
+            let intrinsics = intrinsics.get(s).and_then(Option::as_ref);
+            for hit in detector.detect(&frame.image, intrinsics, Search::Windows(&windows))? {
+                if wanted.iter().any(|(id, _)| *id == hit.id)
+                    && !view.markers.iter().any(|m| m.id == hit.id)
+                {
+                    let at = view.markers.partition_point(|m| m.id < hit.id);
+                    view.markers.insert(at, hit);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// What a camera's thread found in one frame set: the stream's position in the stream list,
+/// the set's index and the view (`None` where the set has no colour frame of the stream).
+type StreamFound = (usize, (usize, Option<CameraView>));
+
+/// Frames a marker that appears is looked for backwards, at most.
+const LOOK_BACK_FRAMES: usize = 32;
+
+/// Where a marker was last seen: the frame (counted in the stream), its corners and its
+/// corners in the frame before that, where it was seen there too.
+type LastSeen = (usize, [Point2<f64>; 4], Option<[Point2<f64>; 4]>);
+
+/// A frame of one stream that may still gain markers looked for backwards.
+struct Slot {
+    set: Arc<FrameSet>,
+    /// The stream's frame's timestamp, where the set has one.
+    timestamp_ns: Option<u64>,
+    /// Whether it follows the slot before without a frame set skipped.
+    follows: bool,
+    /// `None` where the set has no colour frame of the stream.
+    found: Option<Vec<Detected>>,
+    /// The window each id was looked for in; `None`: searched whole.
+    searched: Option<BTreeMap<u32, PixelWindow>>,
+}
+
+/// The markers in one colour stream's frames, pushed in order. Every `full_frame_every`-th
+/// frame, and every one that does not follow a frame of the stream, is searched whole; the
+/// others only in windows around where each marker seen so far was last seen and where its
+/// velocity takes it ([`window_for`]). A marker found that the frame before lacks is then
+/// looked for backwards, up to [`LOOK_BACK_FRAMES`], in every frame not yet searched for it
+/// where it would now be, in a window around where it was found after. [`search_before_first`]
+/// covers what lies beyond the look-back.
+struct StreamSearch {
+    every: usize,
+    /// Frames pushed.
+    pushed: usize,
+    slots: VecDeque<Slot>,
+    recent: BTreeMap<u32, LastSeen>,
+    last_index: Option<usize>,
+}
+
+impl StreamSearch {
+    fn new(full_frame_every: usize) -> Self {
+        Self {
+            every: full_frame_every.max(1),
+            pushed: 0,
+            slots: VecDeque::new(),
+            recent: BTreeMap::new(),
+            last_index: None,
+        }
+    }
+
+    /// Searches `set`'s frame of stream `name`; returns the frames that can gain no more
+    /// markers, as (set index, view).
+    fn push(
+        &mut self,
+        detector: &mut MarkerDetector,
+        set: Arc<FrameSet>,
+        name: &str,
+        intrinsics: Option<&CameraIntrinsics>,
+    ) -> Result<Vec<(usize, Option<CameraView>)>, AnnotateError> {
+        let follows = self.last_index.is_some_and(|l| l + 1 == set.index);
+        self.last_index = Some(set.index);
+        let k = self.pushed;
+        self.pushed += 1;
+        let frame = set.frames.get(name).filter(|f| f.kind == StreamKind::Color);
+        let Some((image, timestamp_ns)) = frame.map(|f| (&f.image, f.timestamp_ns)) else {
+            self.slots.push_back(Slot {
+                set,
+                timestamp_ns: None,
+                follows,
+                found: None,
+                searched: None,
+            });
+            return Ok(self.done(false));
+        };
+        let (width, height) = image.size();
+        let (width, height) = (width as usize, height as usize);
+        let previous = self
+            .slots
+            .back()
+            .filter(|_| follows)
+            .and_then(|s| s.found.as_ref());
+        let (found, searched) = if k.is_multiple_of(self.every) || previous.is_none() {
+            (detector.detect(image, intrinsics, Search::Frame)?, None)
+        } else {
+            let mut ids = BTreeMap::new();
+            for (id, (f, now, before)) in &self.recent {
+                let ahead = before.map(|b| (b, k - f));
+                if let Some(w) = window_for(now, ahead, width, height) {
+                    ids.insert(*id, w);
+                }
+            }
+            let windows = merged(ids.values().copied().collect());
+            let found = detector.detect(image, intrinsics, Search::Windows(&windows))?;
+            (found, Some(ids))
+        };
+        let newcomers: Vec<Detected> = match previous {
+            Some(previous) => found
+                .iter()
+                .filter(|m| !previous.iter().any(|p| p.id == m.id))
+                .copied()
+                .collect(),
+            None => Vec::new(),
+        };
+        for m in &found {
+            let before = self
+                .recent
+                .get(&m.id)
+                .filter(|(f, ..)| follows && *f + 1 == k)
+                .map(|(_, c, _)| *c);
+            self.recent.insert(m.id, (k, m.corners_px, before));
+        }
+        self.slots.push_back(Slot {
+            set: Arc::clone(&set),
+            timestamp_ns: Some(timestamp_ns),
+            follows,
+            found: Some(found),
+            searched,
+        });
+        for m in newcomers {
+            self.look_back(detector, &m, name, intrinsics, width, height)?;
+        }
+        Ok(self.done(false))
+    }
+
+    /// Looks for `m`, found in the newest frame, in the frames before it.
+    fn look_back(
+        &mut self,
+        detector: &mut MarkerDetector,
+        m: &Detected,
+        name: &str,
+        intrinsics: Option<&CameraIntrinsics>,
+        width: usize,
+        height: usize,
+    ) -> Result<(), AnnotateError> {
+        // From where it was found after; with its velocity while it is found frame after frame.
+        let (mut next, mut after) = (m.corners_px, None);
+        let newest = self.slots.len() - 1;
+        for u in (newest.saturating_sub(LOOK_BACK_FRAMES)..newest).rev() {
+            if !self.slots[u + 1].follows {
+                break;
+            }
+            let slot = &mut self.slots[u];
+            let image = slot
+                .set
+                .frames
+                .get(name)
+                .filter(|f| f.kind == StreamKind::Color)
+                .map(|f| &f.image);
+            let (Some(image), Some(found)) = (image, slot.found.as_mut()) else {
+                break;
+            };
+            if found.iter().any(|d| d.id == m.id) {
+                break;
+            }
+            let Some(ids) = slot.searched.as_mut() else {
+                after = None;
+                continue;
+            };
+            let Some(window) = window_for(&next, after.map(|a| (a, 1)), width, height) else {
+                break;
+            };
+            // Looked for there already, in a window that held where it is now expected.
+            if ids
+                .get(&m.id)
+                .is_some_and(|w| w.holds(&next, width, height))
+            {
+                after = None;
+                continue;
+            }
+            ids.insert(m.id, window);
+            let hit = detector
+                .detect(image, intrinsics, Search::Windows(&[window]))?
+                .into_iter()
+                .find(|d| d.id == m.id);
+            match hit {
+                Some(hit) => {
+                    let at = found.partition_point(|d| d.id < hit.id);
+                    found.insert(at, hit);
+                    (next, after) = (hit.corners_px, Some(next));
+                }
+                None => after = None,
+            }
+        }
+        Ok(())
+    }
+
+    /// Takes the frames out that can gain no more markers (all of them at the `end`).
+    fn done(&mut self, end: bool) -> Vec<(usize, Option<CameraView>)> {
+        let keep = if end { 0 } else { LOOK_BACK_FRAMES };
+        let mut out = Vec::new();
+        while self.slots.len() > keep {
+            let Some(slot) = self.slots.pop_front() else {
+                break;
+            };
+            let view = slot
+                .found
+                .zip(slot.timestamp_ns)
+                .map(|(markers, timestamp_ns)| CameraView {
+                    timestamp_ns,
+                    markers,
+                    searched_whole: slot.searched.is_none(),
+                });
+            out.push((slot.set.index, view));
+        }
+        out
+    }
+
+    /// The frames still held.
+    fn finish(mut self) -> Vec<(usize, Option<CameraView>)> {
+        self.done(true)
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1826,6 +2417,7 @@ pub fn detect_only(
     let refinement = Refinement {
         edges: false,
         response: CameraResponse::Srgb,
+        full_frame_every: 1,
     };
     let (sets, _) = detect_take(
         take,
@@ -1865,6 +2457,11 @@ pub fn track_take(
             options.min_marker_px, options.max_reprojection_px
         )));
     }
+    if options.full_frame_every == 0 {
+        return Err(AnnotateError::InvalidOptions(
+            "full_frame_every must be at least 1 (1: search every frame whole)".into(),
+        ));
+    }
     let (dictionary, marker_of) = check_object(object)?;
     let (cameras, reference) = check_rig(take, rig, options)?;
     let reference_from_rig = *rig
@@ -1882,6 +2479,7 @@ pub fn track_take(
     let refinement = Refinement {
         edges: options.edge_refinement,
         response: options.camera_response,
+        full_frame_every: options.full_frame_every,
     };
     let (sets, truncated) = detect_take(
         take,
@@ -2163,6 +2761,7 @@ pub fn check_recording(
     let refinement = Refinement {
         edges: false,
         response: CameraResponse::Srgb,
+        full_frame_every: 1,
     };
     let (sets, _) = detect_take(
         take,
@@ -2547,11 +3146,12 @@ mod corner_accuracy {
         let object = truth.object.as_ref().unwrap();
         let take = Take::open(&path).unwrap();
         let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
-        let plain = MarkerDetector::new(
+        let mut plain = MarkerDetector::new(
             dictionary,
             Refinement {
                 edges: false,
                 response: CameraResponse::Srgb,
+                full_frame_every: 1,
             },
         )
         .unwrap();
@@ -2577,7 +3177,7 @@ mod corner_accuracy {
                 else {
                     continue;
                 };
-                for d in plain.detect(&frame.image, None).unwrap() {
+                for d in plain.detect(&frame.image, None, Search::Frame).unwrap() {
                     let Some(m) = object.markers.iter().position(|m| m.id == d.id) else {
                         continue;
                     };
@@ -2620,6 +3220,95 @@ mod corner_accuracy {
             }
         }
         (views, out)
+    }
+
+    /// The detections of a simulated take's frame sets, every frame searched whole and with
+    /// whole-frame searches every `every` frames (as `track_take` runs them).
+    fn whole_and_windowed(
+        category: Category,
+        seed: u64,
+        every: usize,
+    ) -> (Vec<SetDetections>, Vec<SetDetections>) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("take.mcap");
+        let mut config = SimConfig::object(category, seed);
+        config.capture.fps = 15.0;
+        config.capture.max_duration_s = 4.0;
+        config.capture.writer.color_encoding = ColorEncoding::Mono8;
+        simulate(&config, &path, &|_| {}).unwrap();
+        let take = Take::open(&path).unwrap();
+        let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
+        let streams: Vec<String> = take
+            .streams()
+            .iter()
+            .filter(|s| s.kind == StreamKind::Color)
+            .map(|s| s.name.clone())
+            .collect();
+        let run = |full_frame_every| {
+            let refinement = Refinement {
+                edges: false,
+                response: CameraResponse::Srgb,
+                full_frame_every,
+            };
+            let intrinsics = vec![None; streams.len()];
+            detect_take(
+                &take,
+                None,
+                &streams,
+                &intrinsics,
+                dictionary,
+                refinement,
+                &|_, _| {},
+            )
+            .unwrap()
+            .0
+        };
+        (run(1), run(every))
+    }
+
+    #[test]
+    fn windowed_detection_finds_the_whole_frame_markers_with_the_same_corners() {
+        // Doors and lids swing through the hand's reach at 15 fps (up to ~40 px a frame).
+        for (category, seed) in [
+            (Category::Microwave, 3),
+            (Category::Dishwasher, 7),
+            (Category::StorageFurniture, 9),
+        ] {
+            let (whole, windowed) = whole_and_windowed(category, seed, 4);
+            assert_eq!(whole.len(), windowed.len());
+            let (mut views, mut missed) = (0usize, 0usize);
+            for (w, d) in whole.iter().zip(&windowed) {
+                assert_eq!(w.index, d.index);
+                let set = w.index;
+                for (w, d) in w.cameras.iter().zip(&d.cameras) {
+                    let (w, d) = (
+                        w.as_ref().map_or(&[][..], |v| &v.markers),
+                        d.as_ref().map_or(&[][..], |v| &v.markers),
+                    );
+                    views += w.len();
+                    // Nothing found that the whole frame does not show, and at the same
+                    // corners to the bit.
+                    for m in d {
+                        let same = w.iter().find(|x| x.id == m.id);
+                        let same = same.unwrap_or_else(|| panic!("{category}: extra {}", m.id));
+                        assert_eq!(m.corners_px, same.corners_px, "{category}: {}", m.id);
+                    }
+                    for m in w.iter().filter(|m| !d.iter().any(|x| x.id == m.id)) {
+                        missed += 1;
+                        eprintln!(
+                            "{category}: set {set} missed {} at {:?}",
+                            m.id, m.corners_px[0]
+                        );
+                    }
+                }
+            }
+            eprintln!("{category}: {missed} of {views} views missed");
+            assert!(views > 300, "{category}: {views}");
+            assert!(
+                missed * 200 <= views,
+                "{category}: {missed} of {views} missed"
+            );
+        }
     }
 
     #[test]
