@@ -711,7 +711,9 @@ fn detect_take(
                     };
                 for set in sets {
                     match set {
-                        Ok(set) => {
+                        Ok(mut set) => {
+                            // The cameras' threads hold sets for their look-back: colour only.
+                            set.frames.retain(|_, f| f.kind == StreamKind::Color);
                             let set = Arc::new(set);
                             if n_streams == 0 {
                                 let _ = tx.send(Ok(SetDetections {
