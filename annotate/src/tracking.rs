@@ -15,12 +15,13 @@
 //!    windows around where each marker seen so far was last seen and where its velocity takes
 //!    it; a marker that appears is then looked for backwards, up to 32 frames, in the frames
 //!    not yet searched for it where it would be, and at the end, where it was first found,
-//!    in every earlier frame searched in windows only (reading the take again as far as such
-//!    frames go). A marker found in a window is found with the same id and the same corners,
-//!    bit for bit, as in the whole frame: the windows keep 16 px beyond the reach of the
-//!    detector's adaptive thresholds, and one found nearer a window's edge is looked for again
-//!    in a window centred on it. So a marker is missed only where it outruns its window while
-//!    it is not found in the frames around (a lid swinging shut behind the hand).
+//!    in the frames before the look-back's that were searched in windows only (reading the
+//!    take again as far as such frames go). A marker found in a window is found with the same
+//!    id and the same corners, bit for bit, as in the whole frame: the windows keep 16 px
+//!    beyond the reach of the detector's adaptive thresholds, and one found nearer a window's
+//!    edge is looked for again in a window centred on it. So a marker is missed only where it
+//!    outruns its window while it is not found in the frames around (a lid swinging shut
+//!    behind the hand).
 //!    Markers whose shortest side is under [`TrackOptions::min_marker_px`] are dropped.
 //! 2. **Planar solutions**: per detected marker both poses of `solvePnPGeneric` with
 //!    `SOLVEPNP_IPPE_SQUARE` (through the camera's lens model), with their reprojection errors.
@@ -805,7 +806,10 @@ fn search_before_first(
             }
         }
     }
-    // Where there is something to look for: a frame searched in windows before a marker's first.
+    // The frame sets before a marker's first beyond the look-back, which searched the last
+    // `LOOK_BACK_FRAMES` before it around where it was found.
+    let beyond = |p: usize| p.saturating_sub(LOOK_BACK_FRAMES);
+    // Where there is something to look for: a frame searched in windows only before those.
     let unsearched_before = |p: usize, s: usize| {
         results[..p]
             .iter()
@@ -814,7 +818,7 @@ fn search_before_first(
     let Some(last) = first
         .iter()
         .enumerate()
-        .flat_map(|(s, f)| f.values().map(move |(p, _)| (s, *p)))
+        .flat_map(|(s, f)| f.values().map(move |(p, _)| (s, beyond(*p))))
         .filter(|(s, p)| unsearched_before(*p, *s))
         .map(|(_, p)| results[p].index)
         .max()
@@ -843,7 +847,7 @@ fn search_before_first(
             let (width, height) = (width as usize, height as usize);
             let wanted: Vec<(u32, PixelWindow)> = first[s]
                 .iter()
-                .filter(|(id, (q, _))| p < *q && !view.markers.iter().any(|m| m.id == **id))
+                .filter(|(id, (q, _))| p < beyond(*q) && !view.markers.iter().any(|m| m.id == **id))
                 .filter_map(|(id, (_, c))| Some((*id, window_for(c, None, width, height)?)))
                 .collect();
             if wanted.is_empty() {
