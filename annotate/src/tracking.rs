@@ -683,7 +683,6 @@ fn detect_take(
                 // Set index → its reference timestamp, the views so far and how many there are.
                 let mut pending: BTreeMap<usize, (u64, Vec<Option<CameraView>>, usize)> =
                     BTreeMap::new();
-                let mut found_rx = Some(found_rx);
                 let collect =
                     |pending: &mut BTreeMap<usize, (u64, Vec<_>, usize)>,
                      r: Result<StreamFound, AnnotateError>,
@@ -734,17 +733,13 @@ fn detect_take(
                             let _ = tx.send(Err(e.into()));
                         }
                     }
-                    if let Some(rx) = &found_rx {
-                        for r in rx.try_iter() {
-                            collect(&mut pending, r, &tx);
-                        }
+                    for r in found_rx.try_iter() {
+                        collect(&mut pending, r, &tx);
                     }
                 }
                 drop(camera_tx);
-                if let Some(rx) = found_rx.take() {
-                    for r in rx {
-                        collect(&mut pending, r, &tx);
-                    }
+                for r in found_rx {
+                    collect(&mut pending, r, &tx);
                 }
             });
         }
