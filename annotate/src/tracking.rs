@@ -3133,16 +3133,28 @@ mod corner_accuracy {
             .dictionary
     }
 
-    /// The marker views detected, and per view that the edges refined its id, shortest side and
-    /// mean corner error of `OpenCV`'s and of the refined corners.
-    fn corner_errors(category: Category, seed: u64) -> (usize, Vec<(u32, f64, f64, f64)>) {
+    /// A simulated take of `category` with mono8 colour frames, `seconds` long at `fps`, in a
+    /// temporary folder (kept while the first part lives).
+    fn mono8_take(
+        category: Category,
+        seed: u64,
+        fps: f64,
+        seconds: f64,
+    ) -> (tempfile::TempDir, std::path::PathBuf) {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("take.mcap");
         let mut config = SimConfig::object(category, seed);
-        config.capture.fps = 10.0;
-        config.capture.max_duration_s = 1.0;
+        config.capture.fps = fps;
+        config.capture.max_duration_s = seconds;
         config.capture.writer.color_encoding = ColorEncoding::Mono8;
         simulate(&config, &path, &|_| {}).unwrap();
+        (dir, path)
+    }
+
+    /// The marker views detected, and per view that the edges refined its id, shortest side and
+    /// mean corner error of `OpenCV`'s and of the refined corners.
+    fn corner_errors(category: Category, seed: u64) -> (usize, Vec<(u32, f64, f64, f64)>) {
+        let (_dir, path) = mono8_take(category, seed, 10.0, 1.0);
         let truth = GroundTruth::load(&truth_path(&path)).unwrap();
         let object = truth.object.as_ref().unwrap();
         let take = Take::open(&path).unwrap();
@@ -3230,13 +3242,7 @@ mod corner_accuracy {
         seed: u64,
         every: usize,
     ) -> (Vec<SetDetections>, Vec<SetDetections>) {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("take.mcap");
-        let mut config = SimConfig::object(category, seed);
-        config.capture.fps = 15.0;
-        config.capture.max_duration_s = 4.0;
-        config.capture.writer.color_encoding = ColorEncoding::Mono8;
-        simulate(&config, &path, &|_| {}).unwrap();
+        let (_dir, path) = mono8_take(category, seed, 15.0, 4.0);
         let take = Take::open(&path).unwrap();
         let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
         let streams: Vec<String> = take
