@@ -900,7 +900,6 @@ struct StreamSearch {
     pushed: usize,
     slots: VecDeque<Slot>,
     recent: BTreeMap<u32, LastSeen>,
-    last_index: Option<usize>,
 }
 
 impl StreamSearch {
@@ -910,7 +909,6 @@ impl StreamSearch {
             pushed: 0,
             slots: VecDeque::new(),
             recent: BTreeMap::new(),
-            last_index: None,
         }
     }
 
@@ -923,8 +921,11 @@ impl StreamSearch {
         name: &str,
         intrinsics: Option<&CameraIntrinsics>,
     ) -> Result<Vec<(usize, Option<CameraView>)>, AnnotateError> {
-        let follows = self.last_index.is_some_and(|l| l + 1 == set.index);
-        self.last_index = Some(set.index);
+        // `done` keeps the frames of the look-back, so the last one pushed is still held.
+        let follows = self
+            .slots
+            .back()
+            .is_some_and(|l| l.set.index + 1 == set.index);
         let k = self.pushed;
         self.pushed += 1;
         let frame = set.frames.get(name).filter(|f| f.kind == StreamKind::Color);
