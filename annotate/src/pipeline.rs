@@ -65,6 +65,9 @@ pub struct TakeAnnotation {
     pub tracking: Tracking,
     /// Per joint of `labels.joints`, its fit (in the parent link's frame).
     pub fits: Vec<JointFit>,
+    /// The take as opened for the tracking, its frame headers read: [`crate::qa_pictures`]
+    /// reads its frames from it without scanning the file again.
+    pub take: Take,
 }
 
 /// SHA-256 of a file, hex.
@@ -615,6 +618,7 @@ pub fn annotate_take(
         labels,
         tracking,
         fits,
+        take,
     })
 }
 

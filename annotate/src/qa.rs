@@ -1,8 +1,6 @@
 //! QA pictures of a labelled take: each joint's state over time, and one frame with the fitted
 //! axes drawn on it.
 
-use std::path::Path;
-
 use nalgebra::{Point3, Vector3};
 use opencv::core::{Mat, Point, Scalar, Vector};
 use opencv::imgproc;
@@ -171,7 +169,7 @@ fn states_png(labels: &Labels) -> Result<Vec<u8>, AnnotateError> {
 /// or the first colour camera), with every joint's axis drawn (±25 cm about the anchor) and
 /// named.
 fn axes_png(
-    recording: &Path,
+    take: &Take,
     rig: &Rig,
     labels: &Labels,
     tracking: &Tracking,
@@ -198,32 +196,21 @@ fn axes_png(
         return Ok(None);
     };
     let wanted = tracking.frames[best].index;
-    let take = Take::open(recording).map_err(|e| AnnotateError::Take {
-        path: recording.to_owned(),
-        reason: e.to_string(),
-    })?;
     let options = SyncOptions {
         reference: Some(tracking.reference.clone()),
         ..SyncOptions::default()
     };
-    let sets = take.frame_sets(&options).map_err(|e| AnnotateError::Take {
-        path: recording.to_owned(),
-        reason: e.to_string(),
-    })?;
-    let mut grey = None;
-    for set in sets {
-        let set = set.map_err(|e| AnnotateError::Take {
-            path: recording.to_owned(),
+    // Only the chunks holding that set's frames are read (the take's chunk index).
+    let set = take
+        .frame_set(&options, wanted)
+        .map_err(|e| AnnotateError::Take {
+            path: take.path().to_owned(),
             reason: e.to_string(),
         })?;
-        if set.index == wanted {
-            if let Some(frame) = set.frames.get(&colour.name) {
-                let (w, h) = frame.image.size();
-                grey = frame.image.to_mono8().map(|g| (w, h, g));
-            }
-            break;
-        }
-    }
+    let grey = set.frames.get(&colour.name).and_then(|frame| {
+        let (w, h) = frame.image.size();
+        frame.image.to_mono8().map(|g| (w, h, g))
+    });
     let Some((w, h, grey)) = grey else {
         return Ok(None);
     };
@@ -269,13 +256,13 @@ fn axes_png(
 /// The QA pictures of a labelled take, named: `states.png` and, when a frame shows the links,
 /// `axes.png`.
 pub fn qa_pictures(
-    recording: &Path,
+    take: &Take,
     rig: &Rig,
     labels: &Labels,
     tracking: &Tracking,
 ) -> Result<Vec<(String, Vec<u8>)>, AnnotateError> {
     let mut out = vec![("states.png".to_owned(), states_png(labels)?)];
-    if let Some(axes) = axes_png(recording, rig, labels, tracking)? {
+    if let Some(axes) = axes_png(take, rig, labels, tracking)? {
         out.push(("axes.png".to_owned(), axes));
     }
     Ok(out)

@@ -768,6 +768,7 @@ fn detect_take(
     }
     results.sort_by_key(|s| s.index);
     if refinement.full_frame_every > 1 {
+        // Planned from the frame headers the first read scanned (the take keeps them).
         let again = take.frame_sets(&SyncOptions {
             reference: reference.map(str::to_owned),
             ..SyncOptions::default()

@@ -4,7 +4,8 @@
 //!
 //! - [`TakeWriter`] writes a take from a [`Rig`](pokenet_geom::Rig) and [`SessionMetadata`];
 //! - [`Take`] opens one, reconstructs the rig and streams its [`Frame`]s with bounded memory,
-//!   grouped into synchronised [`FrameSet`]s by [`Take::frame_sets`] if wanted;
+//!   grouped into synchronised [`FrameSet`]s by [`Take::frame_sets`] if wanted, or reads one
+//!   set by its index through the chunk index ([`Take::frame_set`]);
 //! - [`inspect`] reports on a file (also a truncated or corrupt one) as an [`InspectReport`];
 //! - [`ObjectDescription`] is the marker layout of an object (a YAML file);
 //! - [`Recorder`] records a take from [`Camera`]s (see *Recording from devices*), and

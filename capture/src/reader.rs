@@ -105,6 +105,10 @@ pub struct Take {
     attachment_locations: BTreeMap<String, AttachmentLocation>,
     summary_present: bool,
     damage: Option<Damaged>,
+    /// The frame headers, once [`Self::frame_headers`](crate::Take::frame_headers) has read
+    /// them: each later [`Self::frame_sets`](crate::Take::frame_sets) plans from them instead of
+    /// decompressing the whole file again.
+    pub(crate) frame_headers: std::sync::OnceLock<Vec<crate::sync::StreamFrameHeaders>>,
 }
 
 impl Take {
@@ -426,6 +430,7 @@ impl Take {
             attachment_locations: a.attachment_locations,
             summary_present: a.summary_present,
             damage: a.damage,
+            frame_headers: std::sync::OnceLock::new(),
         })
     }
 
@@ -566,11 +571,7 @@ impl Take {
     /// end, and a mismatch is reported as [`CaptureError::Corrupt`] after them.
     #[must_use]
     pub fn frames(&self) -> Frames {
-        let streams = self
-            .streams
-            .iter()
-            .map(|s| (s.name.clone(), (s.kind, s.width, s.height)))
-            .collect();
+        let streams = self.stream_sizes();
         match RecordStream::open(&self.path) {
             Ok(stream) => Frames {
                 path: self.path.clone(),
@@ -593,6 +594,104 @@ impl Take {
                 finished: false,
             },
         }
+    }
+
+    /// Stream name → kind and calibrated size, what a frame of each stream must match.
+    fn stream_sizes(&self) -> BTreeMap<String, (StreamKind, u32, u32)> {
+        self.streams
+            .iter()
+            .map(|s| (s.name.clone(), (s.kind, s.width, s.height)))
+            .collect()
+    }
+
+    /// Reads the frames `wanted` (`(stream, log time ns, sequence)` each) through the summary's
+    /// chunk index: only the chunks whose time span holds one of them are read and
+    /// decompressed, each checked against its CRC before a frame of it is decoded. `Ok(None)`
+    /// where the take has no summary, or its index does not lead to every frame; the caller
+    /// then streams the file instead.
+    pub(crate) fn frames_by_index(
+        &self,
+        wanted: &[(String, u64, u32)],
+    ) -> Result<Option<Vec<Frame>>> {
+        if !self.summary_present {
+            return Ok(None);
+        }
+        let Some(info) = scan::read_summary(&self.path, self.file_size)? else {
+            return Ok(None);
+        };
+        let summary = &info.summary;
+        let streams = self.stream_sizes();
+        // Frame channels: id → role.
+        let roles: BTreeMap<u16, ChannelRole> = summary
+            .channels
+            .iter()
+            .map(|(id, ch)| {
+                let schema = ch
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.as_str())
+                    .unwrap_or_default();
+                (*id, ChannelRole::classify(&ch.topic, schema, &ch.metadata))
+            })
+            .filter(|(_, role)| role.frame_stream().is_some())
+            .collect();
+        let on_stream = |id: u16, name: &str| {
+            roles
+                .get(&id)
+                .and_then(ChannelRole::frame_stream)
+                .is_some_and(|(n, _)| n == name)
+        };
+        let mut found: Vec<Option<Frame>> = vec![None; wanted.len()];
+        for chunk in &summary.chunk_indexes {
+            let needed: Vec<usize> = (0..wanted.len())
+                .filter(|&k| {
+                    let (name, t, _) = &wanted[k];
+                    found[k].is_none()
+                        && (chunk.message_start_time..=chunk.message_end_time).contains(t)
+                        && chunk
+                            .message_index_offsets
+                            .keys()
+                            .any(|&id| on_stream(id, name))
+                })
+                .collect();
+            if needed.is_empty() {
+                continue;
+            }
+            let at = chunk.chunk_start_offset;
+            let damaged = |e: mcap::McapError| {
+                CaptureError::corrupt(&self.path, format!("chunk at byte {at}: {e}"))
+            };
+            let body = scan::read_record_at(&self.path, at, chunk.chunk_length, op::CHUNK)?;
+            let Record::Chunk { header, data } =
+                mcap::parse_record(op::CHUNK, &body).map_err(damaged)?
+            else {
+                return Err(CaptureError::corrupt(
+                    &self.path,
+                    format!("the chunk index points at byte {at}, which holds no chunk"),
+                ));
+            };
+            // Gathered over the whole chunk first: its CRC is checked as its end is read.
+            let mut hits = Vec::new();
+            for record in mcap::read::ChunkReader::new(header, &data).map_err(damaged)? {
+                if let Record::Message { header, data } = record.map_err(damaged)? {
+                    for &k in &needed {
+                        let (name, t, sequence) = &wanted[k];
+                        if header.log_time == *t
+                            && header.sequence == *sequence
+                            && on_stream(header.channel_id, name)
+                        {
+                            hits.push((k, header.channel_id, data.clone().into_owned()));
+                        }
+                    }
+                }
+            }
+            for (k, id, data) in hits {
+                let (_, t, sequence) = &wanted[k];
+                found[k] = frame_of_message(&roles[&id], &streams, *t, *sequence, &data)
+                    .map_err(|d| d.into_error(&self.path, 0))?;
+            }
+        }
+        Ok(found.into_iter().collect())
     }
 }
 
@@ -685,33 +784,8 @@ impl Iterator for Frames {
                             header.channel_id
                         ))));
                     };
-                    let Some((name, _)) = role.frame_stream() else {
-                        return Ok(None);
-                    };
-                    let Some(&(kind, width, height)) = streams.get(name) else {
-                        return Ok(None);
-                    };
-                    let image = decode_frame(role, &data, name, (width, height))
-                        .map_err(|e| StreamError::Damage(Damage::Corrupt(e.to_string())))?;
-                    let size = image.size();
-                    let image_kind = match image {
-                        FrameImage::Depth16 { .. } => StreamKind::Depth,
-                        _ => StreamKind::Color,
-                    };
-                    if image_kind != kind || size != (width, height) {
-                        return Err(StreamError::Damage(Damage::Corrupt(format!(
-                            "stream {name:?}: a {}x{} {image_kind:?} frame on a {width}x{height} \
-                             {kind:?} stream",
-                            size.0, size.1
-                        ))));
-                    }
-                    Ok(Some(Frame {
-                        stream: name.to_owned(),
-                        kind,
-                        timestamp_ns: header.log_time,
-                        sequence: header.sequence,
-                        image,
-                    }))
+                    frame_of_message(role, streams, header.log_time, header.sequence, &data)
+                        .map_err(StreamError::Damage)
                 }
                 _ => Ok(None),
             }
@@ -738,6 +812,45 @@ impl Iterator for Frames {
 }
 
 impl std::iter::FusedIterator for Frames {}
+
+/// The frame a message carries: `Ok(None)` for a message that is not a frame of a stream in
+/// `streams` (stream name → kind and calibrated size), damage where the frame does not decode
+/// or does not match its stream.
+fn frame_of_message(
+    role: &ChannelRole,
+    streams: &BTreeMap<String, (StreamKind, u32, u32)>,
+    log_time_ns: u64,
+    sequence: u32,
+    data: &[u8],
+) -> std::result::Result<Option<Frame>, Damage> {
+    let Some((name, _)) = role.frame_stream() else {
+        return Ok(None);
+    };
+    let Some(&(kind, width, height)) = streams.get(name) else {
+        return Ok(None);
+    };
+    let image = decode_frame(role, data, name, (width, height))
+        .map_err(|e| Damage::Corrupt(e.to_string()))?;
+    let size = image.size();
+    let image_kind = match image {
+        FrameImage::Depth16 { .. } => StreamKind::Depth,
+        _ => StreamKind::Color,
+    };
+    if image_kind != kind || size != (width, height) {
+        return Err(Damage::Corrupt(format!(
+            "stream {name:?}: a {}x{} {image_kind:?} frame on a {width}x{height} {kind:?} \
+             stream",
+            size.0, size.1
+        )));
+    }
+    Ok(Some(Frame {
+        stream: name.to_owned(),
+        kind,
+        timestamp_ns: log_time_ns,
+        sequence,
+        image,
+    }))
+}
 
 /// The size a PNG's header announces.
 fn png_size(bytes: &[u8]) -> Option<(u32, u32)> {

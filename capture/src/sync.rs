@@ -434,6 +434,20 @@ impl Take {
     /// frames and the iterator ends with the [`CaptureError::Truncated`] error; other damage
     /// found by the first pass is an error here.
     pub fn frame_sets(&self, options: &SyncOptions) -> Result<FrameSets> {
+        Ok(FrameSets {
+            frames: self.frames(),
+            plan: self.sync_plan(options)?,
+            ordinals: BTreeMap::new(),
+            pending: BTreeMap::new(),
+            next: 0,
+            require_complete: options.require_complete,
+            trailing: None,
+            input_done: false,
+        })
+    }
+
+    /// The plan [`Self::frame_sets`] follows, without reading a frame.
+    pub fn sync_plan(&self, options: &SyncOptions) -> Result<SyncPlan> {
         let headers = self.frame_headers()?;
         let reference = match &options.reference {
             Some(r) => {
@@ -448,22 +462,65 @@ impl Take {
                 .map(|s| s.name.clone())
                 .ok_or_else(|| self.unknown_stream("<reference>"))?,
         };
-        let plan = plan_sync(&headers, &reference, options.tolerance_ns)?;
-        Ok(FrameSets {
-            frames: self.frames(),
-            plan,
-            ordinals: BTreeMap::new(),
-            pending: BTreeMap::new(),
-            next: 0,
-            require_complete: options.require_complete,
-            trailing: None,
-            input_done: false,
-        })
+        plan_sync(&headers, &reference, options.tolerance_ns)
+    }
+
+    /// Frame set `index` of the plan, the set [`Self::frame_sets`] yields with that index
+    /// (incomplete or not: `require_complete` is not applied), read without the frames before
+    /// it: through the chunk index, where the take has a summary, only the chunks holding its
+    /// frames are decompressed. A take without one is streamed up to the set.
+    pub fn frame_set(&self, options: &SyncOptions, index: usize) -> Result<FrameSet> {
+        let plan = self.sync_plan(options)?;
+        let Some(planned) = plan.sets.get(index) else {
+            return Err(CaptureError::invalid(format!(
+                "{}: no frame set {index}, the take has {} frame sets",
+                self.path().display(),
+                plan.sets.len()
+            )));
+        };
+        let headers = self.frame_headers()?;
+        let wanted: Vec<(String, u64, u32)> = planned
+            .members
+            .iter()
+            .filter_map(|(stream, &fi)| {
+                let (_, frames) = headers.iter().find(|(n, _)| n == stream)?;
+                let &(t, sequence) = frames.get(fi)?;
+                Some((stream.clone(), t, sequence))
+            })
+            .collect();
+        if wanted.len() == planned.members.len()
+            && let Some(frames) = self.frames_by_index(&wanted)?
+        {
+            return Ok(FrameSet {
+                index,
+                reference_timestamp_ns: planned.reference_timestamp_ns,
+                frames: frames.into_iter().map(|f| (f.stream.clone(), f)).collect(),
+                missing: planned.missing.clone(),
+            });
+        }
+        let options = SyncOptions {
+            require_complete: false,
+            ..options.clone()
+        };
+        for set in self.frame_sets(&options)? {
+            let set = set?;
+            if set.index == index {
+                return Ok(set);
+            }
+        }
+        Err(CaptureError::corrupt(
+            self.path(),
+            format!("frame set {index} is planned but its frames were not read"),
+        ))
     }
 
     /// `(timestamp_ns, sequence)` of every readable frame per stream, in rig order, from a scan
-    /// of the message headers (no image is decoded).
+    /// of the message headers (no image is decoded). The scan decompresses the whole file, so
+    /// it runs once per opened take: later calls (and [`Self::frame_sets`]) return what it read.
     pub fn frame_headers(&self) -> Result<Vec<StreamFrameHeaders>> {
+        if let Some(headers) = self.frame_headers.get() {
+            return Ok(headers.clone());
+        }
         let scanned = scan::scan(
             self.path(),
             ScanOptions {
@@ -477,7 +534,7 @@ impl Take {
             return Err(d.into_error(self.path(), scanned.frames));
         }
         let mut by_stream = scanned.frame_headers;
-        Ok(self
+        let headers: Vec<StreamFrameHeaders> = self
             .streams()
             .iter()
             .map(|s| {
@@ -486,7 +543,8 @@ impl Take {
                     by_stream.remove(&s.name).unwrap_or_default(),
                 )
             })
-            .collect())
+            .collect();
+        Ok(self.frame_headers.get_or_init(|| headers).clone())
     }
 }
 

@@ -1486,3 +1486,128 @@ fn a_camera_stuck_in_a_grab_is_given_up_when_stopping() {
     assert!(report.streams[0].frames >= 12, "{:?}", report.streams[0]);
     assert!(take.has_summary());
 }
+
+#[test]
+fn a_frame_set_read_through_the_chunk_index_is_the_streamed_set() {
+    for compression in [
+        ChunkCompression::None,
+        ChunkCompression::Lz4,
+        ChunkCompression::Zstd { level: 1 },
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("take.mcap");
+        let options = WriterOptions {
+            compression,
+            chunk_size_bytes: 16 * 1024,
+            color_encoding: ColorEncoding::Rgb8,
+        };
+        let src = source_frames(10, &[("cam1", 4), ("cam0", 7), ("cam0", 8)]);
+        write_take(&path, &options, &src);
+        let take = Take::open(&path).unwrap();
+        assert!(take.has_summary());
+        for sync in [
+            SyncOptions::default(),
+            SyncOptions {
+                reference: Some("cam1".into()),
+                tolerance_ns: Some(10_000_000),
+                require_complete: true,
+            },
+        ] {
+            // Every set, incomplete ones too.
+            let streamed: Vec<FrameSet> = take
+                .frame_sets(&SyncOptions {
+                    require_complete: false,
+                    ..sync.clone()
+                })
+                .unwrap()
+                .collect::<Result<_>>()
+                .unwrap();
+            assert!(streamed.iter().any(|s| !s.missing.is_empty()));
+            for want in &streamed {
+                let got = take.frame_set(&sync, want.index).unwrap();
+                assert_eq!(&got, want, "{compression:?}, set {}", want.index);
+            }
+            let err = take.frame_set(&sync, streamed.len()).unwrap_err();
+            assert!(err.to_string().contains("take.mcap"), "{err}");
+            let count = streamed.len();
+            assert!(
+                err.to_string()
+                    .contains(&format!("no frame set {count}, the take has {count}")),
+                "{err}"
+            );
+        }
+        // The headers were scanned once, for the first plan; the plans after it reuse them.
+        assert_eq!(
+            take.frame_headers.get().unwrap(),
+            &take.frame_headers().unwrap()
+        );
+    }
+}
+
+#[test]
+fn a_frame_set_of_a_take_without_summary_is_streamed_up_to_it() {
+    let options = WriterOptions {
+        compression: ChunkCompression::Zstd { level: 1 },
+        chunk_size_bytes: 8 * 1024,
+        color_encoding: ColorEncoding::Mono8,
+    };
+    let (dir, bytes, _) = take_bytes(&options, 12);
+    let full = write_file(dir.path(), "full.mcap", &bytes);
+    let cut = write_file(dir.path(), "cut.mcap", &bytes[..bytes.len() * 3 / 4]);
+    let take = Take::open(&cut).unwrap();
+    assert!(!take.has_summary());
+    let whole: Vec<FrameSet> = Take::open(&full)
+        .unwrap()
+        .frame_sets(&SyncOptions::default())
+        .unwrap()
+        .collect::<Result<_>>()
+        .unwrap();
+    let readable = take
+        .frame_sets(&SyncOptions::default())
+        .unwrap()
+        .filter(Result::is_ok)
+        .count();
+    assert!(readable > 2, "{readable}");
+    for want in &whole[..readable] {
+        let got = take.frame_set(&SyncOptions::default(), want.index).unwrap();
+        assert_eq!(&got, want, "set {}", want.index);
+    }
+}
+
+#[test]
+fn a_frame_set_read_through_the_chunk_index_is_checked_against_the_chunk_crc() {
+    let options = WriterOptions {
+        compression: ChunkCompression::None,
+        chunk_size_bytes: 8 * 1024,
+        color_encoding: ColorEncoding::Rgb8,
+    };
+    let (dir, bytes, _) = take_bytes(&options, 6);
+    let path = write_file(dir.path(), "take.mcap", &bytes);
+    let take = Take::open(&path).unwrap();
+    let sets: Vec<FrameSet> = take
+        .frame_sets(&SyncOptions::default())
+        .unwrap()
+        .collect::<Result<_>>()
+        .unwrap();
+    // A pixel flipped after the take was opened and planned: the chunk that holds it no
+    // longer matches its CRC, so no set with a frame of it is returned.
+    let mut bad = bytes.clone();
+    bad[bytes.len() / 2] ^= 0x5A;
+    std::fs::write(&path, &bad).unwrap();
+    let mut corrupt = 0;
+    for want in &sets {
+        match take.frame_set(&SyncOptions::default(), want.index) {
+            Ok(got) => assert_eq!(&got, want, "set {}", want.index),
+            Err(e) => {
+                assert!(matches!(e, CaptureError::Corrupt { .. }), "{e}");
+                assert!(e.to_string().ends_with("take.mcap"), "{e}");
+                corrupt += 1;
+            }
+        }
+    }
+    assert!(
+        corrupt >= 1 && corrupt < sets.len(),
+        "{corrupt} of {}",
+        sets.len()
+    );
+}

@@ -267,7 +267,7 @@ pub(crate) fn label_one(
     let qa = out.join("qa");
     std::fs::create_dir_all(&qa).with_context(|| format!("creating folder {}", qa.display()))?;
     for (name, png) in
-        pokenet_annotate::qa_pictures(recording, &rig_model, &labels, &result.tracking)?
+        pokenet_annotate::qa_pictures(&result.take, &rig_model, &labels, &result.tracking)?
     {
         write_atomic(&qa.join(name), &png)?;
     }

@@ -181,7 +181,10 @@ fn annotate(args: &AnnotateArgs) -> anyhow::Result<ExitCode> {
         args.json,
     );
     for _ in 0..args.repeat {
+        // Opened afresh for each run, as `annotate_take` opens it: a take plans its frame sets
+        // from a scan of the whole file once, and both runs pay for that scan.
         let start = Instant::now();
+        let take = pokenet_capture::Take::open(&report.recording)?;
         sets = pokenet_annotate::detect_only(&take, &rig, &object)?;
         detect_s.push(start.elapsed().as_secs_f64());
         let start = Instant::now();
