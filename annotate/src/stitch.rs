@@ -845,6 +845,7 @@ mod tests {
                 .collect(),
             links: vec![link("base", base, 1), door],
             corner_inset_px: BTreeMap::new(),
+            corner_inset_left_px: BTreeMap::new(),
             warnings: Vec::new(),
         };
         (tracking, axis, hinge)

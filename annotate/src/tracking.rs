@@ -50,6 +50,11 @@
 //! 6. **Refinement**, four rounds: velocities from the last pass, every non-anchor marker's
 //!    `link_from_marker` refitted by Levenberg–Marquardt over all its views with the link poses
 //!    fixed (block-coordinate bundle adjustment), then the link poses again.
+//! 7. **Corner inset**: steps 2–6 run in rounds. The views fused across the cameras show how
+//!    far `OpenCV`'s corners lie inside the printed square (blur); each camera's corners are
+//!    moved out by that inset and the links tracked again, until no inset changes by 0.01 px:
+//!    first on every 3rd frame set, then on all ([`Tracking::corner_inset_px`],
+//!    [`Tracking::corner_inset_left_px`]).
 //!
 //! No pose is invented: a link without an accepted view in a frame set is `None` there.
 //!
@@ -153,6 +158,10 @@ pub struct Tracking {
     /// could not measure ([`TrackOptions::edge_refinement`]) were moved out by it; refined
     /// corners carry no inset and are left alone.
     pub corner_inset_px: BTreeMap<String, f64>,
+    /// Per colour camera, the part of its inset the last round of estimation still found, not
+    /// applied, pixels: within 0.01 px once the estimate has settled.
+    #[serde(default)]
+    pub corner_inset_left_px: BTreeMap<String, f64>,
     /// What the caller should know (markers left out, unknown ids, a link never seen, a
     /// truncated take).
     pub warnings: Vec<String>,
@@ -2551,19 +2560,12 @@ pub fn track_take(
         .iter()
         .map(|s| (s.timestamp_ns.saturating_sub(t0)) as f64 * 1e-9)
         .collect();
-    // Per link: planar solutions, constellation, poses (in parallel over links). Then the
-    // cameras' corner insets from the views fused across cameras; while they change, the
-    // corners are corrected and the links tracked again.
-    let mut inset_px = vec![0.0; cameras.len()];
-    let mut results: Vec<LinkResult> = Vec::new();
-    // The insets the kept results were tracked with (the last round's update is not applied).
-    let mut applied_px = inset_px.clone();
-    for round in 0..MAX_INSET_ROUNDS {
-        applied_px.clone_from(&inset_px);
-        results = (0..n_links)
+    // Per link: planar solutions, constellation, poses (in parallel over links).
+    let track_links = |sets: &[SetDetections], times_s: &[f64], inset_px: &[f64]| {
+        (0..n_links)
             .into_par_iter()
             .map(|l| {
-                let frames = link_observations(l, &sets, &cameras, &marker_of, options, &inset_px)?;
+                let frames = link_observations(l, sets, &cameras, &marker_of, options, inset_px)?;
                 let input = LinkInput {
                     name: &object.links[l].name,
                     markers: object.links[l]
@@ -2572,28 +2574,36 @@ pub fn track_take(
                         .map(|m| (m.id, m.side_m))
                         .collect(),
                     frames,
-                    times_s: times_s.clone(),
+                    times_s: times_s.to_vec(),
                     cameras: &cameras,
                     max_px: options.max_reprojection_px,
                 };
                 Ok(track_link(&input))
             })
-            .collect::<Result<Vec<_>, AnnotateError>>()?;
-        let mut changed = false;
-        for (c, inset) in inset_px.iter_mut().enumerate() {
-            let mut stats = InsetStats::default();
-            for r in &results {
-                if let Some(s) = r.inset.get(c) {
-                    stats.merge(s);
-                }
-            }
-            if let Some(delta) = stats.estimate_px() {
-                let next = (*inset + delta).clamp(-MAX_INSET_PX, MAX_INSET_PX);
-                changed |= (next - *inset).abs() > 0.01;
-                *inset = next;
+            .collect::<Result<Vec<LinkResult>, AnnotateError>>()
+    };
+    // The cameras' corner insets, from the views fused across cameras: while they change, the
+    // corners are corrected and the links tracked again. First on every `INSET_STRIDE`-th
+    // frame set (still at least `MIN_INSET_SETS` of them), then on all of them from there.
+    let stride = (sets.len() / MIN_INSET_SETS).clamp(1, INSET_STRIDE);
+    let mut inset_px = vec![0.0; cameras.len()];
+    if stride > 1 {
+        let sampled: Vec<SetDetections> = sets.iter().step_by(stride).cloned().collect();
+        let sampled_times_s: Vec<f64> = times_s.iter().step_by(stride).copied().collect();
+        for _ in 0..MAX_INSET_ROUNDS {
+            let results = track_links(&sampled, &sampled_times_s, &inset_px)?;
+            if !update_insets(&mut inset_px, &results) {
+                break;
             }
         }
-        if !changed || round + 1 == MAX_INSET_ROUNDS {
+    }
+    let mut results = Vec::new();
+    // The insets the kept results were tracked with (the last round's update is not applied).
+    let mut applied_px = inset_px.clone();
+    for round in 0..MAX_INSET_ROUNDS {
+        applied_px.clone_from(&inset_px);
+        results = track_links(&sets, &times_s, &inset_px)?;
+        if !update_insets(&mut inset_px, &results) || round + 1 == MAX_INSET_ROUNDS {
             break;
         }
     }
@@ -2666,6 +2676,11 @@ pub fn track_take(
             .zip(&applied_px)
             .map(|(c, i)| (c.name.clone(), *i))
             .collect(),
+        corner_inset_left_px: cameras
+            .iter()
+            .zip(applied_px.iter().zip(&inset_px))
+            .map(|(c, (applied, found))| (c.name.clone(), found - applied))
+            .collect(),
         reference,
         frames: sets
             .iter()
@@ -2679,8 +2694,37 @@ pub fn track_take(
     })
 }
 
-/// Rounds of corner-inset estimation (each tracks every link once).
-const MAX_INSET_ROUNDS: usize = 4;
+/// Moves each camera's corner inset by what the views fused across cameras in `results` still
+/// show of it; whether one moved by more than 0.01 px.
+fn update_insets(inset_px: &mut [f64], results: &[LinkResult]) -> bool {
+    let mut changed = false;
+    for (c, inset) in inset_px.iter_mut().enumerate() {
+        let mut stats = InsetStats::default();
+        for r in results {
+            if let Some(s) = r.inset.get(c) {
+                stats.merge(s);
+            }
+        }
+        if let Some(delta) = stats.estimate_px() {
+            let next = (*inset + delta).clamp(-MAX_INSET_PX, MAX_INSET_PX);
+            changed |= (next - *inset).abs() > 0.01;
+            *inset = next;
+        }
+    }
+    changed
+}
+
+/// Rounds of corner-inset estimation at most, on the sampled frame sets and then on all (each
+/// tracks every link once). A round finds only part of the inset still left, about half on
+/// the 55 benchmark takes (the fused poses absorb the rest), so the insets creep up for
+/// several rounds: 4 rounds left up to 0.1 px of them on some takes (a door's anchor 1.5 mm
+/// off). The rounds stop once no inset changes by 0.01 px.
+const MAX_INSET_ROUNDS: usize = 12;
+/// The corner insets are first estimated on every this many frame sets (thousands of corners
+/// still, at a third of the cost of a round), so that few rounds on all of them are left.
+const INSET_STRIDE: usize = 3;
+/// Frame sets the corner insets are estimated on at least (shorter takes: all of them).
+const MIN_INSET_SETS: usize = 60;
 /// Largest corner inset accepted, pixels.
 const MAX_INSET_PX: f64 = 1.5;
 

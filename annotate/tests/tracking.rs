@@ -28,6 +28,18 @@ fn description_of(recording: &Path) -> ObjectDescription {
     ObjectDescription::load(recording.with_file_name(format!("{id}.object.yaml"))).unwrap()
 }
 
+/// `track_take` with the default options and the take's own rig.
+fn track(take: &Take, object: &ObjectDescription) -> Tracking {
+    track_take(
+        take,
+        take.rig(),
+        object,
+        &TrackOptions::default(),
+        &|_, _| {},
+    )
+    .unwrap()
+}
+
 fn median(values: &mut [f64]) -> f64 {
     values.sort_by(f64::total_cmp);
     if values.is_empty() {
@@ -196,14 +208,7 @@ fn tracked_links_match_the_truth() {
         let object = description_of(&recording);
         let take = Take::open(&recording).unwrap();
         let start = Instant::now();
-        let tracking = track_take(
-            &take,
-            take.rig(),
-            &object,
-            &TrackOptions::default(),
-            &|_, _| {},
-        )
-        .unwrap();
+        let tracking = track(&take, &object);
         let wall_s = start.elapsed().as_secs_f64();
         eprintln!(
             "{category} seed {seed}: {} frame sets in {wall_s:.2} s ({:.1} sets/s), \
@@ -303,6 +308,25 @@ fn tracked_links_match_the_truth() {
 }
 
 /// An unused id of the description's dictionary.
+/// 4 rounds of corner-inset estimation (stop 20) left up to 0.1 px of the inset on some
+/// benchmark takes, and 0.035 px on this one.
+#[test]
+fn corner_insets_settle_before_their_rounds_run_out() {
+    // A microwave filmed by both cameras: its door's views fused across them show the inset.
+    let dir = tempfile::tempdir().unwrap();
+    let recording = virtual_take(dir.path(), Category::Microwave, 23, 15.0, 3.0);
+    let object = description_of(&recording);
+    let take = Take::open(&recording).unwrap();
+    let tracking = track(&take, &object);
+    assert_eq!(tracking.corner_inset_px.len(), 2);
+    for (camera, inset) in &tracking.corner_inset_px {
+        let left = tracking.corner_inset_left_px[camera];
+        eprintln!("{camera}: inset {inset:.3} px, {left:.4} px left");
+        assert!(*inset > 0.1 && *inset < 1.5, "{camera}: {inset}");
+        assert!(left.abs() <= 0.01, "{camera}: {left} px of the inset left");
+    }
+}
+
 fn unused_id(object: &ObjectDescription) -> u32 {
     (0..50)
         .find(|id| {
@@ -339,14 +363,7 @@ fn unseen_links_stay_unseen_and_the_recording_check_finds_id_mistakes() {
     let check = check_recording(&take, &with_ghost).unwrap();
     assert!(check.never_seen.contains(&ghost), "{check:?}");
     assert_eq!(check.per_link_frames["ghost"], 0);
-    let tracking = track_take(
-        &take,
-        take.rig(),
-        &with_ghost,
-        &TrackOptions::default(),
-        &|_, _| {},
-    )
-    .unwrap();
+    let tracking = track(&take, &with_ghost);
     let g = tracking.links.last().unwrap();
     assert!(g.poses.iter().all(Option::is_none));
     assert_eq!(g.frames_seen, 0);
@@ -434,14 +451,7 @@ fn tracking_throughput_at_30_fps() {
     let object = description_of(&recording);
     let take = Take::open(&recording).unwrap();
     let start = Instant::now();
-    let tracking = track_take(
-        &take,
-        take.rig(),
-        &object,
-        &TrackOptions::default(),
-        &|_, _| {},
-    )
-    .unwrap();
+    let tracking = track(&take, &object);
     let wall_s = start.elapsed().as_secs_f64();
     eprintln!(
         "{} frame sets in {wall_s:.2} s: {:.1} frame sets/s on {} cores",
