@@ -2312,6 +2312,15 @@ fn check_object(
     Ok((dictionary, marker_of))
 }
 
+/// The names of the take's colour streams, in its order.
+fn colour_streams(take: &Take) -> Vec<String> {
+    take.streams()
+        .iter()
+        .filter(|s| s.kind == StreamKind::Color)
+        .map(|s| s.name.clone())
+        .collect()
+}
+
 /// Checks the rig against the take and returns the colour cameras and the reference stream.
 fn check_rig(
     take: &Take,
@@ -2799,12 +2808,7 @@ pub fn check_recording(
     object: &ObjectDescription,
 ) -> Result<RecordingCheck, AnnotateError> {
     let (dictionary, marker_of) = check_object(object)?;
-    let streams: Vec<String> = take
-        .streams()
-        .iter()
-        .filter(|s| s.kind == StreamKind::Color)
-        .map(|s| s.name.clone())
-        .collect();
+    let streams = colour_streams(take);
     let refinement = Refinement {
         edges: false,
         response: CameraResponse::Srgb,
@@ -3291,12 +3295,7 @@ mod corner_accuracy {
         let (_dir, path) = mono8_take(category, seed, 15.0, 4.0);
         let take = Take::open(&path).unwrap();
         let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
-        let streams: Vec<String> = take
-            .streams()
-            .iter()
-            .filter(|s| s.kind == StreamKind::Color)
-            .map(|s| s.name.clone())
-            .collect();
+        let streams = colour_streams(&take);
         let run = |full_frame_every| {
             let refinement = Refinement {
                 edges: false,
