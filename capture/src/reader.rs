@@ -673,16 +673,15 @@ impl Take {
             // Gathered over the whole chunk first: its CRC is checked as its end is read.
             let mut hits = Vec::new();
             for record in mcap::read::ChunkReader::new(header, &data).map_err(damaged)? {
-                if let Record::Message { header, data } = record.map_err(damaged)? {
-                    for &k in &needed {
+                if let Record::Message { header, data } = record.map_err(damaged)?
+                    && let Some(&k) = needed.iter().find(|&&k| {
                         let (name, t, sequence) = &wanted[k];
-                        if header.log_time == *t
+                        header.log_time == *t
                             && header.sequence == *sequence
                             && on_stream(header.channel_id, name)
-                        {
-                            hits.push((k, header.channel_id, data.clone().into_owned()));
-                        }
-                    }
+                    })
+                {
+                    hits.push((k, header.channel_id, data.into_owned()));
                 }
             }
             for (k, id, data) in hits {

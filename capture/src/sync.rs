@@ -448,7 +448,11 @@ impl Take {
 
     /// The plan [`Self::frame_sets`] follows, without reading a frame.
     pub fn sync_plan(&self, options: &SyncOptions) -> Result<SyncPlan> {
-        let headers = self.frame_headers()?;
+        self.plan_from(&self.frame_headers()?, options)
+    }
+
+    /// The plan of [`Self::sync_plan`] from the take's frame headers.
+    fn plan_from(&self, headers: &[StreamFrameHeaders], options: &SyncOptions) -> Result<SyncPlan> {
         let reference = match &options.reference {
             Some(r) => {
                 self.stream(r)?;
@@ -462,7 +466,7 @@ impl Take {
                 .map(|s| s.name.clone())
                 .ok_or_else(|| self.unknown_stream("<reference>"))?,
         };
-        plan_sync(&headers, &reference, options.tolerance_ns)
+        plan_sync(headers, &reference, options.tolerance_ns)
     }
 
     /// Frame set `index` of the plan, the set [`Self::frame_sets`] yields with that index
@@ -470,7 +474,8 @@ impl Take {
     /// it: through the chunk index, where the take has a summary, only the chunks holding its
     /// frames are decompressed. A take without one is streamed up to the set.
     pub fn frame_set(&self, options: &SyncOptions, index: usize) -> Result<FrameSet> {
-        let plan = self.sync_plan(options)?;
+        let headers = self.frame_headers()?;
+        let plan = self.plan_from(&headers, options)?;
         let Some(planned) = plan.sets.get(index) else {
             return Err(CaptureError::invalid(format!(
                 "{}: no frame set {index}, the take has {} frame sets",
@@ -478,7 +483,6 @@ impl Take {
                 plan.sets.len()
             )));
         };
-        let headers = self.frame_headers()?;
         let wanted: Vec<(String, u64, u32)> = planned
             .members
             .iter()
