@@ -1075,9 +1075,41 @@ fn axis_uncertainty(
     )
 }
 
+/// Where the runs of [`jackknife_in_runs`] start and end in `ordered`: `blocks` runs that each
+/// hold an equal share of the moving samples ([`Sample::moving`]), the still ones going with
+/// the run they lie in. What pins an axis is the motion; runs of equal sample counts put all
+/// of a door opened once in a long take into one run, whose refit without it has nothing left
+/// to turn and scatters by tens of degrees. With fewer moving samples than four per run, runs
+/// of equal counts.
+fn run_bounds(ordered: &[usize], samples: &[Sample], blocks: usize) -> Vec<(usize, usize)> {
+    let moving = ordered.iter().filter(|&&i| samples[i].moving).count();
+    if moving < 4 * blocks {
+        return (0..blocks)
+            .map(|b| (ordered.len() * b / blocks, ordered.len() * (b + 1) / blocks))
+            .collect();
+    }
+    let mut bounds = vec![0];
+    let mut seen = 0;
+    for (k, &i) in ordered.iter().enumerate() {
+        if samples[i].moving {
+            // The run this moving sample opens.
+            if seen > 0 && seen * blocks / moving > (seen - 1) * blocks / moving {
+                bounds.push(k);
+            }
+            seen += 1;
+        }
+    }
+    bounds.push(ordered.len());
+    bounds.windows(2).map(|w| (w[0], w[1])).collect()
+}
+
 /// Runs (of time, then of state) the delete-one jackknife of [`jackknife_uncertainty`] leaves
-/// out in turn.
-const JACKKNIFE_BLOCKS: usize = 4;
+/// out in turn. The tracking's errors are correlated over long stretches of a take, which
+/// shorter runs do not see: on the 55 takes of `scripts/bench-annotate-accuracy.sh`, the
+/// median anchor error over its 1σ is 0.70 with 3 runs, 0.94 with 4 and 1.30 with 8 (0.67 to
+/// 0.83 for an honest 1σ, by how the error splits across the axis), and the true axis line
+/// lies within 2σ of the anchor for 77.6, 72.4 and 69.0 % of the joints.
+const JACKKNIFE_BLOCKS: usize = 3;
 
 /// Delete-a-block jackknife of the axis direction and the axis line (radians, metres): the
 /// inliers are cut into [`JACKKNIFE_BLOCKS`] runs, the model is refined without each run in
@@ -1103,12 +1135,11 @@ fn jackknife_in_runs(fit: &Fitted, ctx: &Context<'_>, ordered: &[usize]) -> (f64
     if ordered.len() < 4 * blocks {
         return (0.0, 0.0);
     }
+    let runs = run_bounds(ordered, ctx.samples, blocks);
     let full_anchor = anchor_of(&fit.model, &fit.centroid, &ctx.reference_in_child);
     let axis = fit.model.axis;
     let (mut sum_axis, mut sum_anchor) = (0.0, 0.0);
-    for b in 0..blocks {
-        let lo = ordered.len() * b / blocks;
-        let hi = ordered.len() * (b + 1) / blocks;
+    for (lo, hi) in runs {
         let mut inliers = fit.inliers.clone();
         for &i in &ordered[lo..hi] {
             inliers[i] = false;

@@ -693,6 +693,56 @@ fn a_door_moved_in_under_a_seventh_of_the_take_passes_the_minimum_motion_gate() 
     );
 }
 
+/// A door still for most of a long take and opened once: the 1σ's jackknife cut its samples
+/// into runs of equal counts, so one run held the whole swing, and the refit without it had
+/// nothing left to turn (the virtual lab's storage_furniture-0031 doors: axis 1σ 23° for a
+/// 0.1° error, anchor 1σ 154 mm for 2 mm). With runs that each hold a share of the motion, the
+/// 1σ stays the size of the errors: over 12 noise draws, the RMS of the errors is within
+/// 0.3–3 times the median 1σ for the axis and the anchor.
+#[test]
+fn a_door_opened_once_in_a_long_still_take_gets_a_sigma_the_size_of_its_errors() {
+    let anchor = Vector3::new(-0.2, 0.1, 1.6);
+    let door = DoorOpenedOnce {
+        axis: Unit::new_normalize(Vector3::new(0.01, -1.0, 0.02)),
+        anchor,
+        p0: anchor + Vector3::new(0.45, 0.0, 0.1),
+        open_rad: 80.0_f64.to_radians(),
+        n: 300,
+        rest: 200,
+        swing: 25,
+        hold: 10,
+        still: (0.0003, 0.1_f64.to_radians()),
+        moving: (0.0003, 0.1_f64.to_radians()),
+    };
+    let (mut axis_err, mut anchor_err) = (Vec::new(), Vec::new());
+    let (mut axis_sigma, mut anchor_sigma) = (Vec::new(), Vec::new());
+    for seed in 0..12 {
+        let fit = door.fit(100 + seed);
+        assert_eq!(fit.kind, JointKind::Revolute, "{:#?}", fit.candidates);
+        let a = fit.axis.unwrap();
+        let found = a.direction.into_inner();
+        axis_err.push(pokenet_geom::safe_acos(found.dot(&door.axis).abs()).to_degrees());
+        let v = a.anchor_m.coords - door.anchor;
+        anchor_err.push((v - door.axis.into_inner() * v.dot(&door.axis)).norm() * 1e3);
+        axis_sigma.push(a.axis_sigma_deg);
+        anchor_sigma.push(a.anchor_sigma_mm);
+    }
+    let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len() as f64).sqrt();
+    let (axis_rms, anchor_rms) = (rms(&axis_err), rms(&anchor_err));
+    let (axis_med, anchor_med) = (
+        crate::fit::median(&mut axis_sigma),
+        crate::fit::median(&mut anchor_sigma),
+    );
+    assert!(
+        (0.3..3.0).contains(&(axis_rms / axis_med)),
+        "axis: RMS error {axis_rms:.4}°, median 1σ {axis_med:.4}°"
+    );
+    assert!(
+        (0.3..3.0).contains(&(anchor_rms / anchor_med)),
+        "anchor: RMS error {anchor_rms:.3} mm, median 1σ {anchor_med:.3} mm"
+    );
+}
+
 /// A lid first seen mid-swing, through the demonstrator's fingers: its first three views are
 /// turned 1.5° too far about the hinge (fingers over a marker's border; the virtual lab's
 /// laptop-0016, box-0019 and trash_can-0029) and their pose sigmas say they were measured
