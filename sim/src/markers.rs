@@ -300,11 +300,12 @@ pub fn placement_views(object: &ArticulatedObject) -> Vec<nalgebra::Point3<f64>>
 }
 
 /// The object states a link's spots are scored in, each with the joint whose handle the
-/// demonstrator holds: for a movable link, its joint swept over its range with the joints above
-/// it open (a rack on a door moves with the door open) and the joints it requires open (a seat
-/// lifts with the lid up), the others closed, the hand on its handle; for the base, all closed
-/// with the hand away and each joint open alone with the hand on it (an open door hides what is
-/// behind it).
+/// demonstrator holds: for a movable link, its joint swept over its range with the joints it
+/// requires open (a seat lifts with the lid up) and the others closed, the hand on its handle,
+/// and where it rides on another movable link, the same sweep again with the joints above it
+/// open too (a fridge's door-in-door is operated with the door shut or open); for the base,
+/// all closed with the hand away and each joint open alone with the hand on it (an open door
+/// hides what is behind it).
 fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<(Vec<f64>, Option<usize>)> {
     let closed = vec![0.0; object.joints.len()];
     if link == 0 {
@@ -319,30 +320,38 @@ fn placement_states(object: &ArticulatedObject, link: usize) -> Vec<(Vec<f64>, O
     let Some(own) = object.joints.iter().position(|j| j.child == link) else {
         return vec![(closed, None)];
     };
-    let mut base = closed;
     let open = |q: &mut [f64], joint: usize| q[joint] = object.joints[joint].upper;
+    // Requirements chain (at most once round every joint, should a description loop).
+    let mut required_open = closed;
+    let mut required = object.joints[own].requires;
+    for _ in 0..object.joints.len() {
+        let Some(r) = required else { break };
+        open(&mut required_open, r.joint);
+        required = object.joints[r.joint].requires;
+    }
+    let mut starts = vec![required_open.clone()];
+    let mut above_open = required_open;
     let mut parent = object.joints[own].parent;
     while parent != 0 {
         let Some(j) = object.joints.iter().position(|j| j.child == parent) else {
             break;
         };
-        open(&mut base, j);
+        open(&mut above_open, j);
         parent = object.joints[j].parent;
     }
-    // Requirements chain (at most once round every joint, should a description loop).
-    let mut required = object.joints[own].requires;
-    for _ in 0..object.joints.len() {
-        let Some(r) = required else { break };
-        open(&mut base, r.joint);
-        required = object.joints[r.joint].requires;
+    if above_open != starts[0] {
+        starts.push(above_open);
     }
     let joint = &object.joints[own];
-    (0..STATES_PER_JOINT)
-        .map(|k| {
-            let mut q = base.clone();
-            q[own] = joint.lower
-                + (joint.upper - joint.lower) * k as f64 / (STATES_PER_JOINT - 1) as f64;
-            (q, Some(own))
+    starts
+        .iter()
+        .flat_map(|start| {
+            (0..STATES_PER_JOINT).map(move |k| {
+                let mut q = start.clone();
+                q[own] = joint.lower
+                    + (joint.upper - joint.lower) * k as f64 / (STATES_PER_JOINT - 1) as f64;
+                (q, Some(own))
+            })
         })
         .collect()
 }

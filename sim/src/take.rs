@@ -1274,6 +1274,20 @@ mod tests {
         );
     }
 
+    /// Each link's marker coverage ([`crate::markers::link_coverage`]) as the take of
+    /// `category` and `seed` places its markers: its own cameras, with the hand.
+    fn coverage_in_the_takes_cameras(
+        category: Category,
+        seed: u64,
+    ) -> Vec<crate::markers::LinkCoverage> {
+        let config = SimConfig::object(category, seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        let (scene, _, sim_rig) = scene_of(&config, category, &mut rng).unwrap();
+        let cameras = placement_cameras(&sim_rig);
+        let dictionary = ArucoDictionary::from_name(&config.markers.dictionary).unwrap();
+        crate::markers::link_coverage(&scene.object, &dictionary, &cameras, scene.hand.as_ref())
+    }
+
     /// Washing machines 17, 28 and 39 of the accuracy benchmark: the demonstrator's hand on
     /// the detergent drawer's handle and the forearm hid all of the drawer's front from both
     /// cameras, so its one marker there was never seen while it moved and no joint could be
@@ -1284,17 +1298,7 @@ mod tests {
     fn a_detergent_drawer_whose_front_the_hand_hides_keeps_a_marker_in_view() {
         for seed in [17, 28, 39] {
             let category = Category::WashingMachine;
-            let config = SimConfig::object(category, seed);
-            let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-            let (scene, _, sim_rig) = scene_of(&config, category, &mut rng).unwrap();
-            let cameras = placement_cameras(&sim_rig);
-            let dictionary = ArucoDictionary::from_name(&config.markers.dictionary).unwrap();
-            let coverage = crate::markers::link_coverage(
-                &scene.object,
-                &dictionary,
-                &cameras,
-                scene.hand.as_ref(),
-            );
+            let coverage = coverage_in_the_takes_cameras(category, seed);
             let drawer = coverage
                 .iter()
                 .find(|c| c.name == "detergent_drawer")
@@ -1303,6 +1307,28 @@ mod tests {
                 drawer.seen_one >= 5.0 / 13.0 - 1e-9,
                 "washing machine {seed}: the drawer is in view in {:.2} of its states",
                 drawer.seen_one
+            );
+        }
+    }
+
+    /// Fridges 2, 35 and 46 of the accuracy benchmark: staff checked the door-in-door's markers
+    /// with the door open only, so they went where the open door shows them, and the
+    /// demonstrator, who opens the door-in-door with the door shut, hid them all until it
+    /// was nearly open. Its own turn went almost unseen, the track showed the door's swing
+    /// instead, and the joint was labelled on the base with the door's motion in its states.
+    /// The markers are now checked over the door-in-door's sweep with the door shut as well as
+    /// open, and are in view in most of both (they were in at most the open half).
+    #[test]
+    fn a_door_in_doors_markers_are_in_view_with_the_door_shut_too() {
+        for seed in [2, 35, 46] {
+            let category = Category::Fridge;
+            let coverage = coverage_in_the_takes_cameras(category, seed);
+            let panel = coverage.iter().find(|c| c.name == "door_in_door").unwrap();
+            assert!(
+                panel.seen_one >= 0.75,
+                "fridge {seed}: the door-in-door is in view in {:.2} of its states, door shut \
+                 and open",
+                panel.seen_one
             );
         }
     }
