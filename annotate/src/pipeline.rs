@@ -38,7 +38,9 @@ pub struct AnnotateOptions {
     /// Warn when more than this share of a joint's samples are outliers.
     pub max_outlier_fraction: f64,
     /// A movable link is put on another movable link (a rack on a door) when its fit there has
-    /// less than this share of the residual of its fit on the base.
+    /// less than this share of the residual of its fit on the base (and no more outliers), or
+    /// when it rides on that link (a door-in-door carried by its door: still relative to the
+    /// door while the door swings; the door's pose noise makes that fit's residual larger).
     pub reparent_residual_ratio: f64,
 }
 
@@ -197,13 +199,81 @@ fn explains_better(
     base_frames: usize,
     residual_ratio: f64,
 ) -> bool {
-    #[allow(clippy::cast_precision_loss)]
-    let covers = other_frames as f64 >= REPARENT_MIN_COVERAGE * base_frames as f64;
-    covers
+    covers(other_frames, base_frames)
         && on_other.kind != JointKind::Rigid
         && on_base.kind != JointKind::Rigid
         && on_other.residual_rms_mm < residual_ratio * on_base.residual_rms_mm
         && on_other.outlier_fraction <= on_base.outlier_fraction + REPARENT_OUTLIER_SLACK
+}
+
+/// Whether a fit over `other_frames` frame sets covers at least [`REPARENT_MIN_COVERAGE`] of
+/// the `base_frames` of the fit on the base.
+fn covers(other_frames: usize, base_frames: usize) -> bool {
+    #[allow(clippy::cast_precision_loss)]
+    let covers = other_frames as f64 >= REPARENT_MIN_COVERAGE * base_frames as f64;
+    covers
+}
+
+/// Frame sets apart (along the frame sets where the base, the child and the other link are all
+/// seen) over which [`rides_on`] compares poses.
+const RIDE_STEP: usize = 3;
+/// A move over [`RIDE_STEP`] that counts as motion for [`rides_on`]: a turn (radians) or a
+/// shift of the child's marker centroid (metres), either beyond.
+const RIDE_MOVING: (f64, f64) = (0.05, 0.015);
+/// A move under both of these counts as still for [`rides_on`].
+const RIDE_STILL: (f64, f64) = (0.0175, 0.005);
+/// Least steps that must show a ride for [`rides_on`].
+const RIDE_MIN_VOTES: usize = 5;
+
+/// Whether the data say `child` rides on the movable link `other` (a fridge's door-in-door on
+/// its door): over steps of [`RIDE_STEP`] frame sets where `other` moves on the base and the
+/// child moves on the base too, the child is still relative to `other` in at least
+/// [`RIDE_MIN_VOTES`] of them, and in at most a tenth as many is it still on the base while it
+/// moves relative to `other` (what a link on the base shows whenever `other` moves alone). A
+/// door swung with its door-in-door shut carries it along; a door-in-door opened alone moves
+/// the door relative to it, so the door does not ride on its door-in-door. Model-free: a fit
+/// of the child on `other` has the other link's pose noise in it, and its residual can be
+/// larger than that of a fit on the base that calls every frame set of the ride an outlier.
+fn rides_on(tracking: &Tracking, child: usize, other: usize) -> bool {
+    let link = &tracking.links[child];
+    let centroid = centroid_m(link.link_from_marker.values()).coords;
+    let child_on_base = relative_poses(tracking, 0, &link.poses);
+    let other_on_base = relative_poses(tracking, 0, &tracking.links[other].poses);
+    let child_on_other = relative_poses(tracking, other, &link.poses);
+    let common: Vec<usize> = (0..child_on_base.len())
+        .filter(|&f| {
+            child_on_base[f].is_some() && other_on_base[f].is_some() && child_on_other[f].is_some()
+        })
+        .collect();
+    // (turn, shift of the child's centroid) between two poses of a track.
+    let moved = |track: &[Option<Isometry3<f64>>], a: usize, b: usize, point: &Vector3<f64>| {
+        let (Some(x), Some(y)) = (track[a], track[b]) else {
+            return (0.0, 0.0);
+        };
+        let turn = x.rotation.angle_to(&y.rotation);
+        let shift = (x.transform_point(&Point3::from(*point))
+            - y.transform_point(&Point3::from(*point)))
+        .norm();
+        (turn, shift)
+    };
+    let moving = |(turn, shift): (f64, f64)| turn > RIDE_MOVING.0 || shift > RIDE_MOVING.1;
+    let still = |(turn, shift): (f64, f64)| turn < RIDE_STILL.0 && shift < RIDE_STILL.1;
+    let other_centroid = centroid_m(tracking.links[other].link_from_marker.values()).coords;
+    let (mut rides, mut stays) = (0usize, 0usize);
+    for w in common.windows(RIDE_STEP + 1) {
+        let (a, b) = (w[0], w[RIDE_STEP]);
+        if !moving(moved(&other_on_base, a, b, &other_centroid)) {
+            continue;
+        }
+        let on_base = moved(&child_on_base, a, b, &centroid);
+        let on_other = moved(&child_on_other, a, b, &centroid);
+        if moving(on_base) && still(on_other) {
+            rides += 1;
+        } else if still(on_base) && moving(on_other) {
+            stays += 1;
+        }
+    }
+    rides >= RIDE_MIN_VOTES && stays * 10 <= rides
 }
 
 fn fit_on(
@@ -371,7 +441,6 @@ pub fn annotate_take(
             if other == child {
                 continue;
             }
-            // Only links that are themselves on the base: the tree stays two levels deep.
             let Some(c) = fit_on(&tracking, other, child, &options.fit)? else {
                 continue;
             };
@@ -382,7 +451,10 @@ pub fn annotate_take(
                     &b.fit,
                     b.frames.len(),
                     options.reparent_residual_ratio,
-                )
+                ) || (covers(c.frames.len(), b.frames.len())
+                    && c.fit.kind != JointKind::Rigid
+                    && b.fit.kind != JointKind::Rigid
+                    && rides_on(&tracking, child, other))
             });
             if better
                 && best
@@ -393,6 +465,13 @@ pub fn annotate_take(
             }
         }
         chosen.push(best.or_else(|| on_base[k].take()));
+    }
+    // Two levels at most: a link another one rides on stays on the base itself.
+    let parents: Vec<usize> = chosen.iter().flatten().map(|c| c.parent).collect();
+    for (k, &link) in movable.iter().enumerate() {
+        if parents.contains(&link) && chosen[k].as_ref().is_some_and(|c| c.parent != base) {
+            chosen[k] = on_base[k].take();
+        }
     }
     // Labels.
     let name_of = |i: usize| tracking.links[i].name.clone();
@@ -742,5 +821,92 @@ mod tests {
         let mean = static_pose(&poses).unwrap();
         let angle = mean.rotation().angle_to(&half_turn);
         assert!(angle < 1e-3, "{angle} rad from the half turn");
+    }
+
+    /// A fridge's door-in-door opened with the door shut, then carried along as the door
+    /// swings: it rides on the door (its fit there has the door's pose noise in it, so the
+    /// residual alone put it on the base, with the door's swing in its states), and the door
+    /// does not ride on it (it moved relative to the door-in-door while that opened alone).
+    #[test]
+    fn a_door_in_door_carried_by_its_door_rides_on_it_and_not_the_door_on_it() {
+        use std::collections::BTreeMap;
+
+        use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
+
+        use crate::{LinkTracking, TrackedFrame, Tracking};
+
+        let n = 120;
+        let camera_from_base = Isometry3::from_parts(
+            Translation3::new(0.1, 0.2, 2.5),
+            UnitQuaternion::from_euler_angles(-1.9, 0.1, 0.2),
+        );
+        let up = Vector3::z_axis();
+        let hinge = |q: f64, at: Point3<f64>| {
+            Isometry3::rotation_wrt_point(UnitQuaternion::from_axis_angle(&up, q), at)
+        };
+        let ramp = |f: usize, from: usize| ((f as f64 - from as f64) / 30.0).clamp(0.0, 1.0);
+        let jitter = |k: usize| ((k as f64 * 12.9898).sin() * 43_758.545).fract() - 0.5;
+        let noisy = |x: Isometry3<f64>, k: usize| {
+            Isometry3::from_parts(
+                Translation3::new(4e-4 * jitter(6 * k), 4e-4 * jitter(6 * k + 1), 0.0),
+                UnitQuaternion::from_scaled_axis(Vector3::new(
+                    2e-3 * jitter(6 * k + 3),
+                    2e-3 * jitter(6 * k + 4),
+                    2e-3 * jitter(6 * k + 5),
+                )),
+            ) * x
+        };
+        let (mut base, mut door, mut panel) = (Vec::new(), Vec::new(), Vec::new());
+        for f in 0..n {
+            // The door-in-door opens (frames 0–30) with the door shut; the door swings out
+            // (60–90) and back (90–120) with the door-in-door open.
+            let q_panel = 1.4 * ramp(f, 0);
+            let q_door = 1.2 * (ramp(f, 60) - ramp(f, 90));
+            let base_from_door = hinge(q_door, Point3::new(0.4, -0.4, 0.0));
+            let door_from_panel = hinge(q_panel, Point3::new(0.1, -0.42, 0.0));
+            let pose = |x: Isometry3<f64>, k| Some(Transform::from_isometry(noisy(x, k)));
+            base.push(pose(camera_from_base, 3 * f));
+            door.push(pose(camera_from_base * base_from_door, 3 * f + 1));
+            panel.push(pose(
+                camera_from_base * base_from_door * door_from_panel,
+                3 * f + 2,
+            ));
+        }
+        let link =
+            |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, at: [f64; 3]| LinkTracking {
+                name: name.into(),
+                rms_px: poses.iter().map(|p| p.map(|_| 0.2)).collect(),
+                sigma_per_px: Vec::new(),
+                frames_seen: poses.len(),
+                poses,
+                link_from_marker: BTreeMap::from([(
+                    1,
+                    Transform::from_isometry(Isometry3::translation(at[0], at[1], at[2])),
+                )]),
+                seen_by: BTreeMap::new(),
+                flips_corrected: 0,
+                markers_rejected: 0,
+                detached: Vec::new(),
+                stitched_sigma: None,
+            };
+        let tracking = Tracking {
+            reference: "cam0_depth".into(),
+            frames: (0..n)
+                .map(|f| TrackedFrame {
+                    index: f,
+                    timestamp_ns: 1_000_000_000 + f as u64 * 66_666_667,
+                })
+                .collect(),
+            links: vec![
+                link("base", base, [0.0, 0.0, 0.5]),
+                link("door", door, [-0.2, -0.45, 0.9]),
+                link("door_in_door", panel, [-0.1, -0.45, 1.2]),
+            ],
+            corner_inset_px: BTreeMap::new(),
+            corner_inset_left_px: BTreeMap::new(),
+            warnings: Vec::new(),
+        };
+        assert!(super::rides_on(&tracking, 2, 1));
+        assert!(!super::rides_on(&tracking, 1, 2));
     }
 }
