@@ -226,10 +226,10 @@ const RIDE_STILL: (f64, f64) = (0.0175, 0.005);
 const RIDE_MIN_VOTES: usize = 5;
 
 /// Whether the data say `child` rides on the movable link `other` (a fridge's door-in-door on
-/// its door): over steps of [`RIDE_STEP`] frame sets where `other` moves on the base and the
-/// child moves on the base too, the child is still relative to `other` in at least
-/// [`RIDE_MIN_VOTES`] of them, and in at most a tenth as many is it still on the base while it
-/// moves relative to `other` (what a link on the base shows whenever `other` moves alone). A
+/// its door): over steps of [`RIDE_STEP`] frame sets where `other` moves on the base, the child
+/// moves on the base while still relative to `other` (carried) in at least [`RIDE_MIN_VOTES`]
+/// of them, and is still on the base while it moves relative to `other` (what a link on the
+/// base shows whenever `other` moves alone) in at most a tenth as many. A
 /// door swung with its door-in-door shut carries it along; a door-in-door opened alone moves
 /// the door relative to it, so the door does not ride on its door-in-door. Model-free: a fit
 /// of the child on `other` has the other link's pose noise in it, and its residual can be
