@@ -872,23 +872,10 @@ mod tests {
                 3 * f + 2,
             ));
         }
-        let link =
-            |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, at: [f64; 3]| LinkTracking {
-                name: name.into(),
-                rms_px: poses.iter().map(|p| p.map(|_| 0.2)).collect(),
-                sigma_per_px: Vec::new(),
-                frames_seen: poses.len(),
-                poses,
-                link_from_marker: BTreeMap::from([(
-                    1,
-                    Transform::from_isometry(Isometry3::translation(at[0], at[1], at[2])),
-                )]),
-                seen_by: BTreeMap::new(),
-                flips_corrected: 0,
-                markers_rejected: 0,
-                detached: Vec::new(),
-                stitched_sigma: None,
-            };
+        let link = |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, at: [f64; 3]| {
+            let at = Transform::from_isometry(Isometry3::translation(at[0], at[1], at[2]));
+            LinkTracking::seen_as(name, poses, 1, at, 0.2)
+        };
         let tracking = Tracking {
             reference: "cam0_depth".into(),
             frames: (0..n)

@@ -812,20 +812,9 @@ mod tests {
                 Transform::from_isometry(noisy(camera_from_door * link_from_group, 3 * f + 2))
             }));
         }
-        let link =
-            |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, marker: u32| LinkTracking {
-                name: name.into(),
-                rms_px: poses.iter().map(|p| p.map(|_| 0.3)).collect(),
-                sigma_per_px: Vec::new(),
-                frames_seen: poses.iter().flatten().count(),
-                poses,
-                link_from_marker: BTreeMap::from([(marker, Transform::identity())]),
-                seen_by: BTreeMap::new(),
-                flips_corrected: 0,
-                markers_rejected: 0,
-                detached: Vec::new(),
-                stitched_sigma: None,
-            };
+        let link = |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, marker: u32| {
+            LinkTracking::seen_as(name, poses, marker, Transform::identity(), 0.3)
+        };
         let mut door = link("door", front, 21);
         door.detached.push(DetachedGroup {
             views: inner.iter().flatten().count(),

@@ -167,6 +167,34 @@ pub struct Tracking {
     pub warnings: Vec<String>,
 }
 
+#[cfg(test)]
+impl LinkTracking {
+    /// A link tracked as one constellation of one marker (`marker` at `link_from_marker`),
+    /// with `poses` and a reprojection RMS of `rms_px` wherever it is seen; for tests that
+    /// build a [`Tracking`] by hand.
+    pub(crate) fn seen_as(
+        name: &str,
+        poses: Vec<Option<Transform<Camera, Link>>>,
+        marker: u32,
+        link_from_marker: Transform<Link, Marker>,
+        rms_px: f64,
+    ) -> Self {
+        Self {
+            name: name.into(),
+            rms_px: poses.iter().map(|p| p.map(|_| rms_px)).collect(),
+            sigma_per_px: Vec::new(),
+            frames_seen: poses.iter().flatten().count(),
+            poses,
+            link_from_marker: BTreeMap::from([(marker, link_from_marker)]),
+            seen_by: BTreeMap::new(),
+            flips_corrected: 0,
+            markers_rejected: 0,
+            detached: Vec::new(),
+            stitched_sigma: None,
+        }
+    }
+}
+
 /// One frame set.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TrackedFrame {
