@@ -1317,7 +1317,8 @@ mod tests {
     /// was nearly open. Its own turn went almost unseen, the track showed the door's swing
     /// instead, and the joint was labelled on the base with the door's motion in its states.
     /// The markers are now checked over the door-in-door's sweep with the door shut as well as
-    /// open, and are in view in most of both (they were in at most the open half).
+    /// open, and are in view in most of both (placed and checked with the door open only,
+    /// fridge 2's were in view in 0.54 of those states).
     #[test]
     fn a_door_in_doors_markers_are_in_view_with_the_door_shut_too() {
         for seed in [2, 35, 46] {
