@@ -187,7 +187,8 @@ const REPARENT_MIN_COVERAGE: f64 = 0.5;
 /// frame sets) explains its motion better than its fit `on_base` (over `base_frames`): a
 /// joint there too, over at least [`REPARENT_MIN_COVERAGE`] of the base fit's frame sets, with
 /// under `residual_ratio` of the base fit's residual and no more outliers (within
-/// [`REPARENT_OUTLIER_SLACK`]). A fit that calls the samples it cannot explain outliers has a
+/// [`REPARENT_OUTLIER_SLACK`]), or where the link `rides` on the other link ([`rides_on`],
+/// asked only when the rest holds and the residuals do not decide). A fit that calls the samples it cannot explain outliers has a
 /// small residual over the rest: a fridge door seen from its freezer drawer is still while the
 /// drawer slides, and those samples are its outliers there. A fit over the few frame sets
 /// where both links are seen has a small residual too: a toilet's lid seen from its seat only
@@ -198,20 +199,16 @@ fn explains_better(
     on_base: &JointFit,
     base_frames: usize,
     residual_ratio: f64,
+    rides: impl FnOnce() -> bool,
 ) -> bool {
-    covers(other_frames, base_frames)
-        && on_other.kind != JointKind::Rigid
-        && on_base.kind != JointKind::Rigid
-        && on_other.residual_rms_mm < residual_ratio * on_base.residual_rms_mm
-        && on_other.outlier_fraction <= on_base.outlier_fraction + REPARENT_OUTLIER_SLACK
-}
-
-/// Whether a fit over `other_frames` frame sets covers at least [`REPARENT_MIN_COVERAGE`] of
-/// the `base_frames` of the fit on the base.
-fn covers(other_frames: usize, base_frames: usize) -> bool {
     #[allow(clippy::cast_precision_loss)]
     let covers = other_frames as f64 >= REPARENT_MIN_COVERAGE * base_frames as f64;
     covers
+        && on_other.kind != JointKind::Rigid
+        && on_base.kind != JointKind::Rigid
+        && ((on_other.residual_rms_mm < residual_ratio * on_base.residual_rms_mm
+            && on_other.outlier_fraction <= on_base.outlier_fraction + REPARENT_OUTLIER_SLACK)
+            || rides())
 }
 
 /// Frame sets apart (along the frame sets where the base, the child and the other link are all
@@ -451,10 +448,8 @@ pub fn annotate_take(
                     &b.fit,
                     b.frames.len(),
                     options.reparent_residual_ratio,
-                ) || (covers(c.frames.len(), b.frames.len())
-                    && c.fit.kind != JointKind::Rigid
-                    && b.fit.kind != JointKind::Rigid
-                    && rides_on(&tracking, child, other))
+                    || rides_on(&tracking, child, other),
+                )
             });
             if better
                 && best
@@ -780,15 +775,37 @@ mod tests {
             270,
             &door_on_base,
             270,
-            0.5
+            0.5,
+            || false
         ));
         let rack_on_base = fit_with(JointKind::Revolute, 9.0, 0.08);
         let rack_on_door = fit_with(JointKind::Prismatic, 0.3, 0.03);
-        assert!(explains_better(&rack_on_door, 270, &rack_on_base, 270, 0.5));
+        assert!(explains_better(
+            &rack_on_door,
+            270,
+            &rack_on_base,
+            270,
+            0.5,
+            || false
+        ));
         // Rigid on either side is never a reason to move the link.
         let still = fit_with(JointKind::Rigid, 0.1, 0.0);
-        assert!(!explains_better(&rack_on_door, 270, &still, 270, 0.5));
-        assert!(!explains_better(&still, 270, &rack_on_base, 270, 0.5));
+        assert!(!explains_better(
+            &rack_on_door,
+            270,
+            &still,
+            270,
+            0.5,
+            || false
+        ));
+        assert!(!explains_better(
+            &still,
+            270,
+            &rack_on_base,
+            270,
+            0.5,
+            || false
+        ));
     }
 
     /// The virtual lab's toilet-0010: its seat is seen in 27 frame sets, all while the lid is
@@ -798,8 +815,22 @@ mod tests {
     fn a_fit_over_a_few_frame_sets_seen_with_another_link_does_not_take_the_link_off_the_base() {
         let lid_on_base = fit_with(JointKind::Revolute, 5.3, 0.0);
         let lid_on_seat = fit_with(JointKind::Revolute, 2.3, 0.0);
-        assert!(!explains_better(&lid_on_seat, 27, &lid_on_base, 202, 0.5));
-        assert!(explains_better(&lid_on_seat, 150, &lid_on_base, 202, 0.5));
+        assert!(!explains_better(
+            &lid_on_seat,
+            27,
+            &lid_on_base,
+            202,
+            0.5,
+            || false
+        ));
+        assert!(explains_better(
+            &lid_on_seat,
+            150,
+            &lid_on_base,
+            202,
+            0.5,
+            || false
+        ));
     }
 
     #[test]
