@@ -105,7 +105,7 @@ pub use onset::{OnsetOptions, Operation};
 pub use pipeline::{AnnotateOptions, TakeAnnotation, annotate_take, sha256_file};
 pub use qa::qa_pictures;
 pub use stitch::{
-    MAIN_CLEAR_MOTION, MAX_HAND_OVER_GAP_S, MAX_SPREAD_DEG, MAX_SPREAD_MM, stitch_detached_groups,
+    CLEAR_MOTION, MAX_HAND_OVER_GAP_S, MAX_SPREAD_DEG, MAX_SPREAD_MM, stitch_detached_groups,
 };
 pub use track::{ChildLink, ParentLink, PoseTrack};
 pub use tracking::{

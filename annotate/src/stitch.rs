@@ -6,10 +6,12 @@
 //! the same joint, though. [`stitch_detached_groups`] fits the joint to each group's track
 //! relative to the still base and takes the model (axis, anchor and states `θ`) of the
 //! *dominant* group: among those that move, the one through whose joint the most other groups
-//! can be placed; on a tie the link's own markers where they move clearly
-//! ([`MAIN_CLEAR_MOTION`] times the least motion) unless they only slide while another group
-//! turns by 10° or more about an axis known to 2°, then a group that turns by 10° or more (a
-//! slide cannot turn it), then the one that moves most. Every other group's track is a rigid offset of it,
+//! can be placed; on a tie not one that only slides while another group turns by 10° or more
+//! about an axis known to 2° (a slide cannot turn it), then one that moves clearly
+//! ([`CLEAR_MOTION`] times the least motion), then among those the one whose own fit pins
+//! the axis best (the least axis 1σ: the stitched fit follows the dominant group, so its
+//! errors become the link's), and among groups that barely move the one that moves most.
+//! Every other group's track is a rigid offset of it,
 //! `base_from_group(t) = J(θ(t)) · base_from_dominant(0) · dominant_from_group`, where `J`
 //! is the joint's motion. The group's own states relative to its first kept sighting, `φ`,
 //! come from its poses alone (its rotation about the axis, or its travel along it); only
@@ -35,8 +37,9 @@
 //! track takes each placed group's six degrees of freedom as known and its 1σ is too small
 //! (dishwasher-0004: 0.14° for an axis 2.0° off). With those offsets free only each group's
 //! own motion tells the joint, so a stitched link records the least 1σ its joint can claim,
-//! the placed groups' own fits combined by inverse variance ([`StitchedSigma`]); the pipeline
-//! reports the larger of it and the stitched fit's.
+//! the placed groups' own fits combined by inverse variance ([`StitchedSigma`]), scaled by
+//! their Birge ratio where they disagree with the stitched joint beyond their 1σ; the
+//! pipeline reports the larger of it and the stitched fit's.
 //!
 //! The base stands still in front of still cameras: its groups are placed from their
 //! averaged poses.
@@ -58,9 +61,9 @@ pub const MAX_SPREAD_DEG: f64 = 6.0;
 pub const MAX_SPREAD_MM: f64 = 25.0;
 /// A group's turn at least this large outranks groups that look like sliding, radians (10°).
 const STRONG_TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
-/// The link's own markers keep the joint model when their track moves at least this many
-/// times the least motion of a joint (and turns, where another group turns clearly).
-pub const MAIN_CLEAR_MOTION: f64 = 3.0;
+/// A group moves clearly when its track moves at least this many times the least motion of
+/// a joint; the group that gives the joint model is one that moves clearly, where any does.
+pub const CLEAR_MOTION: f64 = 3.0;
 /// A group's clear turn takes the model from the link's own markers that only slide where its
 /// axis is known to within this (1σ), degrees.
 const CLEAR_TURN_MAX_SIGMA_DEG: f64 = 2.0;
@@ -183,13 +186,23 @@ fn merge(
 /// own fits of the joint's type, their information summed; the anchor's taken at `anchor`
 /// (a piece's anchor 1σ grows along the axis by its axis 1σ). Pieces whose own fit is of
 /// another type, or has no finite 1σ, tell nothing. `None` where none tells anything.
+///
+/// The stitched fit follows the piece the others were placed through, so where that piece is
+/// off, the stitched joint is off with it, and the pieces' own fits disagree with it by more
+/// than their 1σ (box-0041: the lid's own markers, 0.15°, lay 1.5° from the stitched axis of
+/// the group they were placed by). Each sum is then scaled by the Birge ratio, the root mean
+/// square over the pieces of their distance from the stitched joint (`direction`, and the
+/// `anchor` from the piece's axis line) in their own 1σ, where it exceeds 1: the scale the
+/// Particle Data Group puts on a mean of measurements that disagree.
 fn stitched_sigma(
     pieces: &[Piece],
     placed: &[Option<Isometry3<f64>>],
     kind: JointKind,
+    direction: &Unit<Vector3<f64>>,
     anchor: &Point3<f64>,
 ) -> Option<StitchedSigma> {
     let (mut axis_information, mut anchor_information) = (0.0, 0.0);
+    let (mut axis_chi2, mut anchor_chi2, mut count) = (0.0, 0.0, 0.0);
     for (piece, _) in pieces.iter().zip(placed).filter(|(_, x)| x.is_some()) {
         let Some((_, fit)) = &piece.fit else {
             continue;
@@ -203,11 +216,18 @@ fn stitched_sigma(
         if axis_rad.is_finite() && axis_rad > 0.0 && anchor_m.is_finite() && anchor_m > 0.0 {
             axis_information += axis_rad.powi(-2);
             anchor_information += anchor_m.powi(-2);
+            let angle_rad = pokenet_geom::safe_acos(axis.direction.dot(direction).abs());
+            let off = anchor - axis.anchor_m;
+            let off_line_m = (off - axis.direction.into_inner() * off.dot(&axis.direction)).norm();
+            axis_chi2 += (angle_rad / axis_rad).powi(2);
+            anchor_chi2 += (off_line_m / anchor_m).powi(2);
+            count += 1.0;
         }
     }
+    let birge = |chi2: f64| (chi2 / count).sqrt().max(1.0);
     (axis_information > 0.0).then(|| StitchedSigma {
-        axis_sigma_deg: axis_information.sqrt().recip().to_degrees(),
-        anchor_sigma_mm: anchor_information.sqrt().recip() * 1e3,
+        axis_sigma_deg: axis_information.sqrt().recip().to_degrees() * birge(axis_chi2),
+        anchor_sigma_mm: anchor_information.sqrt().recip() * 1e3 * birge(anchor_chi2),
     })
 }
 
@@ -609,8 +629,9 @@ fn stitch_link(
             })
     });
     type Placements = Vec<Result<(Isometry3<f64>, usize), String>>;
-    /// Placed groups, the link's own markers moving clearly, a clear turn, motion score.
-    type Rank = (usize, bool, bool, f64);
+    /// Placed groups, no slide beside a clear turn, a clear motion, the sharpness of its own
+    /// axis (its 1σ, negated), motion score.
+    type Rank = (usize, bool, bool, f64, f64);
     let mut best: Option<(usize, Rank, Placements)> = None;
     for &(d, score) in &candidates {
         let placements: Placements = (0..pieces.len())
@@ -625,16 +646,30 @@ fn stitch_link(
             })
             .collect();
         let count = placements.iter().filter(|p| p.is_ok()).count();
-        // The link's own markers keep the model where they show a clear motion themselves,
-        // unless they only slide while another group clearly turns; else a clear turn
-        // outranks what looks like sliding (a door seen over a few degrees only), since a
-        // slide cannot turn a group by STRONG_TURN_RAD.
-        let turns = turns_clearly(d);
-        let main_clear = d == 0 && score >= MAIN_CLEAR_MOTION && (turns || !any_turns);
-        let key = (count, main_clear, turns, score);
-        if best.as_ref().is_none_or(|(_, k, _)| {
-            key.0 > k.0 || (key.0 == k.0 && (key.1, key.2, key.3) > (k.1, k.2, k.3))
-        }) {
+        // A clear turn outranks what looks like sliding (a door seen over a few degrees
+        // only), since a slide cannot turn a group by STRONG_TURN_RAD; then the group whose
+        // own fit pins the axis best gives the model, since the others are placed through
+        // it and the stitched fit follows it (dishwasher-0037: the door's own markers, 1.6°
+        // 1σ, placed its inner group, 0.35°, and the stitched axis was 1.4° off).
+        // Among groups that barely move, a small 1σ tells little (a drawer's front markers
+        // seen only as it starts to move): the one that moves most.
+        let no_slide_beside_turn = turns_clearly(d) || !any_turns;
+        let moves_clearly = score >= CLEAR_MOTION;
+        let sharpness = pieces[d]
+            .fit
+            .as_ref()
+            .and_then(|(_, f)| f.axis.as_ref())
+            .filter(|_| moves_clearly)
+            .map_or(f64::NEG_INFINITY, |a| {
+                if a.axis_sigma_deg.is_finite() {
+                    -a.axis_sigma_deg
+                } else {
+                    f64::NEG_INFINITY
+                }
+            });
+        let key = (count, no_slide_beside_turn, moves_clearly, sharpness, score);
+        // In that order (no NaN: an unknown 1σ is −∞ sharp).
+        if best.as_ref().is_none_or(|(_, k, _)| key > *k) {
             best = Some((d, key, placements));
         }
     }
@@ -738,7 +773,7 @@ fn stitch_link(
         // every placed group, the dominant one among them).
         if placed.iter().flatten().count() >= 2 {
             tracking.links[link].stitched_sigma =
-                stitched_sigma(&pieces, &placed, kind, &axis.anchor_m);
+                stitched_sigma(&pieces, &placed, kind, &axis.direction, &axis.anchor_m);
         }
     }
     Ok(())
@@ -761,6 +796,17 @@ mod tests {
     /// Its front markers (the link's) are seen below 0.55 rad, its inner ones (a detached
     /// group) above, never both; poses jitter by about 0.5 mm and 0.2°.
     fn door_take(link_from_group: &Isometry3<f64>) -> (Tracking, Unit<Vector3<f64>>, Point3<f64>) {
+        door_take_with(link_from_group, 1.0, 0.0)
+    }
+
+    /// [`door_take`] with the front markers' jitter times `front_noise`, and the inner group's
+    /// track turning about the hinge tilted by `inner_tilt_rad` (a group whose views are off
+    /// the same way all along).
+    fn door_take_with(
+        link_from_group: &Isometry3<f64>,
+        front_noise: f64,
+        inner_tilt_rad: f64,
+    ) -> (Tracking, Unit<Vector3<f64>>, Point3<f64>) {
         let n = 150;
         let times_s: Vec<f64> = (0..n).map(|f| f as f64 / 15.0).collect();
         let angle = |t: f64| {
@@ -778,20 +824,22 @@ mod tests {
             Translation3::new(0.02, 0.05, 0.25),
             UnitQuaternion::from_euler_angles(0.0, 0.1, 0.0),
         );
-        let noisy = |x: Isometry3<f64>, k: usize| {
+        let noisy_by = |x: Isometry3<f64>, k: usize, scale: f64| {
             Isometry3::from_parts(
                 Translation3::new(
-                    5e-4 * jitter(6 * k),
-                    5e-4 * jitter(6 * k + 1),
-                    5e-4 * jitter(6 * k + 2),
+                    5e-4 * scale * jitter(6 * k),
+                    5e-4 * scale * jitter(6 * k + 1),
+                    5e-4 * scale * jitter(6 * k + 2),
                 ),
                 UnitQuaternion::from_scaled_axis(Vector3::new(
-                    3.5e-3 * jitter(6 * k + 3),
-                    3.5e-3 * jitter(6 * k + 4),
-                    3.5e-3 * jitter(6 * k + 5),
+                    3.5e-3 * scale * jitter(6 * k + 3),
+                    3.5e-3 * scale * jitter(6 * k + 4),
+                    3.5e-3 * scale * jitter(6 * k + 5),
                 )),
             ) * x
         };
+        let noisy = |x: Isometry3<f64>, k: usize| noisy_by(x, k, 1.0);
+        let tilted = UnitQuaternion::from_scaled_axis(Vector3::y() * inner_tilt_rad) * axis;
         let mut base = Vec::new();
         let mut front = Vec::new();
         let mut inner = Vec::new();
@@ -805,11 +853,14 @@ mod tests {
                 3 * f,
             ))));
             let seen_front = q < 0.55;
-            front.push(
-                seen_front.then(|| Transform::from_isometry(noisy(camera_from_door, 3 * f + 1))),
-            );
+            front.push(seen_front.then(|| {
+                Transform::from_isometry(noisy_by(camera_from_door, 3 * f + 1, front_noise))
+            }));
+            let turn_seen =
+                Isometry3::rotation_wrt_point(UnitQuaternion::from_axis_angle(&tilted, q), hinge);
+            let camera_from_inner = camera_from_base * turn_seen * base_from_closed;
             inner.push((!seen_front).then(|| {
-                Transform::from_isometry(noisy(camera_from_door * link_from_group, 3 * f + 2))
+                Transform::from_isometry(noisy(camera_from_inner * link_from_group, 3 * f + 2))
             }));
         }
         let link = |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, marker: u32| {
@@ -900,6 +951,101 @@ mod tests {
             &FitOptions::default(),
         )
         .unwrap()
+    }
+
+    /// The joint of a group's own track relative to the still base.
+    fn own_fit(
+        tracking: &Tracking,
+        poses: &[Option<Transform<Camera, Link>>],
+        centroid: Point3<f64>,
+    ) -> crate::JointAxis {
+        let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+        let relative = relative_poses(tracking, 0, poses);
+        let (_, fit) = fit_relative(&relative, &[], centroid, &times_ns, &FitOptions::default())
+            .unwrap()
+            .unwrap();
+        assert_eq!(fit.kind, JointKind::Revolute);
+        fit.axis.unwrap()
+    }
+
+    /// The front and inner groups' own fits of `door_take_with`'s door.
+    fn own_fits(tracking: &Tracking) -> (crate::JointAxis, crate::JointAxis) {
+        let door = &tracking.links[1];
+        let group = &door.detached[0];
+        (
+            own_fit(
+                tracking,
+                &door.poses,
+                centroid_m(door.link_from_marker.values()),
+            ),
+            own_fit(
+                tracking,
+                &group.poses,
+                centroid_m(group.group_from_marker.values()),
+            ),
+        )
+    }
+
+    fn angle_deg(a: &Unit<Vector3<f64>>, b: &Unit<Vector3<f64>>) -> f64 {
+        pokenet_geom::safe_acos(a.dot(b).abs()).to_degrees()
+    }
+
+    /// Both groups move clearly and neither places more groups than the other: the model
+    /// comes from the one whose own fit pins the axis best, here the inner group, since the
+    /// front markers jitter eight times as much (here neither places the other, so the inner
+    /// group carries the link). With the link's own markers first (as before), the front kept
+    /// the model, 1.6° off, and the inner group's views went unused (dishwasher-0037, where
+    /// each placed the other: the stitched axis 1.4° off; 0.13° with the sharper group's).
+    #[test]
+    fn the_group_that_pins_the_axis_best_gives_the_stitched_model() {
+        let (mut tracking, axis, _) = door_take_with(&inner_markers_on_the_door(), 8.0, 0.0);
+        let (front, inner) = own_fits(&tracking);
+        let (front_err, inner_err) = (
+            angle_deg(&front.direction, &axis),
+            angle_deg(&inner.direction, &axis),
+        );
+        assert!(front.axis_sigma_deg > 3.0 * inner.axis_sigma_deg);
+        stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        assert!(tracking.links[1].detached.is_empty());
+        let stitched = stitched_door_fit(&tracking).axis.unwrap();
+        let err = angle_deg(&stitched.direction, &axis);
+        assert!(
+            err < 2.0 * inner_err.max(0.05) && err < 0.2 * front_err,
+            "stitched axis {err:.3}° off; the front's own {front_err:.3}°, the inner's \
+             {inner_err:.3}°"
+        );
+    }
+
+    /// The inner group's views are off the same way all along (its track turns about the
+    /// hinge tilted by 1.5°), and its fit pins the axis best, so the stitched joint follows
+    /// it; the front's own fit lies far outside its 1σ of that joint. The least 1σ grows by
+    /// the Birge ratio to the size of the disagreement, where their combination alone claimed
+    /// half of it.
+    #[test]
+    fn a_stitched_sigma_grows_where_the_groups_own_fits_disagree_with_the_stitched_joint() {
+        let (mut tracking, axis, _) =
+            door_take_with(&inner_markers_on_the_door(), 1.5, 1.5f64.to_radians());
+        let (front, inner) = own_fits(&tracking);
+        let combined = (front.axis_sigma_deg.powi(-2) + inner.axis_sigma_deg.powi(-2))
+            .sqrt()
+            .recip();
+        stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
+        let floor = tracking.links[1].stitched_sigma.unwrap();
+        let stitched = stitched_door_fit(&tracking).axis.unwrap();
+        let err = angle_deg(&stitched.direction, &axis);
+        // The stitched joint follows the tilted group, and the combination alone is sure of
+        // far less than its error.
+        assert!(angle_deg(&stitched.direction, &inner.direction) < 0.2);
+        assert!(
+            err > 2.5 * combined,
+            "{err:.3}° off, combined 1σ {combined:.3}°"
+        );
+        let stitched_sigma = stitched.axis_sigma_deg.max(floor.axis_sigma_deg);
+        assert!(
+            err < 2.0 * stitched_sigma && floor.axis_sigma_deg > 1.5 * combined,
+            "{err:.3}° off, 1σ {stitched_sigma:.3}° (least {:.3}°, combined {combined:.3}°)",
+            floor.axis_sigma_deg
+        );
     }
 
     #[test]

@@ -247,7 +247,9 @@ pub struct LinkTracking {
 /// own fits tell it, combined by inverse variance. Each group's placement on the link is
 /// computed through the joint it is stitched by, so a fit over the stitched track takes six
 /// degrees of freedom per group as known and its own 1σ is too small; with those offsets free,
-/// only each group's own motion tells the axis, and their information adds.
+/// only each group's own motion tells the axis, and their information adds. Where the
+/// groups' own fits lie further from the stitched joint than their 1σ, the combination is
+/// scaled by their Birge ratio.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StitchedSigma {
     /// Axis 1σ, degrees.
