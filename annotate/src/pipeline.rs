@@ -175,6 +175,42 @@ struct Candidate {
     fit: JointFit,
 }
 
+/// A movable parent's pose at `frame`: the mean (as [`static_pose`]) of its poses over the
+/// frame sets about `frame` in which its fitted state stays within [`REST_STATE_SIGMAS`] of
+/// its 1σ of the state there, since one frame set's pose of a door is off by its full
+/// tracking noise and every joint labelled on the door would carry it (fridge-0002's
+/// door-in-door: 0.72° off for a 1σ of 0.05° on the door). That frame set's pose alone where
+/// the parent's fit does not cover it.
+fn parent_pose_at_rest(
+    tracking: &Tracking,
+    parent: usize,
+    parent_fit: Option<&Candidate>,
+    frame: usize,
+) -> Option<Transform<Camera, Link>> {
+    let poses = &tracking.links[parent].poses;
+    let single = poses[frame];
+    let Some(fit) = parent_fit else {
+        return single;
+    };
+    let Some(s0) = fit.frames.iter().position(|&f| f == frame) else {
+        return single;
+    };
+    let q0 = fit.fit.states[s0];
+    let tolerance = REST_STATE_SIGMAS * fit.fit.state_sigma;
+    let at_rest = |s: &usize| fit.fit.inliers[*s] && (fit.fit.states[*s] - q0).abs() <= tolerance;
+    let before = (0..s0).rev().take_while(at_rest);
+    let after = (s0..fit.frames.len()).take_while(at_rest);
+    let rest: Vec<_> = before.chain(after).map(|s| poses[fit.frames[s]]).collect();
+    if rest.iter().flatten().count() < 2 {
+        return single;
+    }
+    static_pose(&rest)
+}
+
+/// How far (in its state's 1σ) a movable parent's state may stray from its state at a frame
+/// set for its pose there to be averaged with it ([`parent_pose_at_rest`]).
+const REST_STATE_SIGMAS: f64 = 3.0;
+
 /// How much larger a share of outliers a link's fit on another movable link may have than its
 /// fit on the base, for that link to count as its parent.
 const REPARENT_OUTLIER_SLACK: f64 = 0.05;
@@ -547,11 +583,16 @@ pub fn annotate_take(
             continue;
         };
         // Into the reference frame with the parent's pose: the still base's (as its track was
-        // made), or a movable parent's at the first frame of the track.
+        // made), or a movable parent's at the first frame of the track, averaged over the rest
+        // of the parent about that frame.
         let reference_from_parent = if c.parent == base {
             static_pose(&tracking.links[base].poses)
         } else {
-            tracking.links[c.parent].poses[c.frames[0]]
+            let parent_fit = movable
+                .iter()
+                .position(|&m| m == c.parent)
+                .and_then(|k| chosen[k].as_ref());
+            parent_pose_at_rest(&tracking, c.parent, parent_fit, c.frames[0])
         };
         let Some(reference_from_parent) = reference_from_parent else {
             warnings.push(format!(
@@ -854,12 +895,11 @@ mod tests {
         assert!(angle < 1e-3, "{angle} rad from the half turn");
     }
 
-    /// A fridge's door-in-door opened with the door shut, then carried along as the door
-    /// swings: it rides on the door (its fit there has the door's pose noise in it, so the
-    /// residual alone put it on the base, with the door's swing in its states), and the door
-    /// does not ride on it (it moved relative to the door-in-door while that opened alone).
-    #[test]
-    fn a_door_in_door_carried_by_its_door_rides_on_it_and_not_the_door_on_it() {
+    /// A fridge's door-in-door opened with the door shut (frames 0–30), then carried along as
+    /// the door swings out (60–90) and back (90–120); the poses jitter by about 0.2 mm and
+    /// 0.06°. With `camera_from_base · base_from_door(q)` (the door's true pose at its state
+    /// `q`).
+    fn door_in_door_tracking() -> (crate::Tracking, impl Fn(f64) -> nalgebra::Isometry3<f64>) {
         use std::collections::BTreeMap;
 
         use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
@@ -872,11 +912,12 @@ mod tests {
             UnitQuaternion::from_euler_angles(-1.9, 0.1, 0.2),
         );
         let up = Vector3::z_axis();
-        let hinge = |q: f64, at: Point3<f64>| {
+        let hinge = move |q: f64, at: Point3<f64>| {
             Isometry3::rotation_wrt_point(UnitQuaternion::from_axis_angle(&up, q), at)
         };
         let ramp = |f: usize, from: usize| ((f as f64 - from as f64) / 30.0).clamp(0.0, 1.0);
-        let jitter = |k: usize| ((k as f64 * 12.9898).sin() * 43_758.545).fract() - 0.5;
+        // Zero mean: `fract` keeps the sign, `rem_euclid` does not.
+        let jitter = |k: usize| ((k as f64 * 12.9898).sin() * 43_758.545).rem_euclid(1.0) - 0.5;
         let noisy = |x: Isometry3<f64>, k: usize| {
             Isometry3::from_parts(
                 Translation3::new(4e-4 * jitter(6 * k), 4e-4 * jitter(6 * k + 1), 0.0),
@@ -887,21 +928,17 @@ mod tests {
                 )),
             ) * x
         };
+        let camera_from_door =
+            move |q: f64| camera_from_base * hinge(q, Point3::new(0.4, -0.4, 0.0));
         let (mut base, mut door, mut panel) = (Vec::new(), Vec::new(), Vec::new());
         for f in 0..n {
-            // The door-in-door opens (frames 0–30) with the door shut; the door swings out
-            // (60–90) and back (90–120) with the door-in-door open.
             let q_panel = 1.4 * ramp(f, 0);
             let q_door = 1.2 * (ramp(f, 60) - ramp(f, 90));
-            let base_from_door = hinge(q_door, Point3::new(0.4, -0.4, 0.0));
             let door_from_panel = hinge(q_panel, Point3::new(0.1, -0.42, 0.0));
             let pose = |x: Isometry3<f64>, k| Some(Transform::from_isometry(noisy(x, k)));
             base.push(pose(camera_from_base, 3 * f));
-            door.push(pose(camera_from_base * base_from_door, 3 * f + 1));
-            panel.push(pose(
-                camera_from_base * base_from_door * door_from_panel,
-                3 * f + 2,
-            ));
+            door.push(pose(camera_from_door(q_door), 3 * f + 1));
+            panel.push(pose(camera_from_door(q_door) * door_from_panel, 3 * f + 2));
         }
         let link = |name: &str, poses: Vec<Option<Transform<Camera, Link>>>, at: [f64; 3]| {
             let at = Transform::from_isometry(Isometry3::translation(at[0], at[1], at[2]));
@@ -924,7 +961,66 @@ mod tests {
             corner_inset_left_px: BTreeMap::new(),
             warnings: Vec::new(),
         };
+        (tracking, camera_from_door)
+    }
+
+    /// The door-in-door rides on the door (its fit there has the door's pose noise in it, so
+    /// the residual alone put it on the base, with the door's swing in its states), and the
+    /// door does not ride on it (it moved relative to the door-in-door while that opened
+    /// alone).
+    #[test]
+    fn a_door_in_door_carried_by_its_door_rides_on_it_and_not_the_door_on_it() {
+        let (tracking, _) = door_in_door_tracking();
         assert!(super::rides_on(&tracking, 2, 1));
         assert!(!super::rides_on(&tracking, 1, 2));
+    }
+
+    /// A joint on the door is put into the camera frame by the door's pose where that joint's
+    /// track starts. One frame set's pose carries the door's whole tracking noise into the
+    /// joint (fridge-0002's door-in-door: 0.72° off for a 1σ of 0.05°); the mean over the
+    /// door's rest about it does not.
+    #[test]
+    fn a_joint_on_a_door_is_placed_by_the_doors_rest_pose_not_by_one_frame() {
+        let (tracking, camera_from_door) = door_in_door_tracking();
+        let door = super::fit_on(&tracking, 0, 1, &crate::FitOptions::default())
+            .unwrap()
+            .expect("the door's fit");
+        let truth = camera_from_door(0.0);
+        let error = |p: &Transform<Camera, Link>| {
+            let d = truth.inverse() * p.isometry();
+            (d.rotation.angle(), d.translation.vector.norm())
+        };
+        // One frame set's pose is off by the noise; the rest's mean by far less.
+        let single: Vec<(f64, f64)> = (0..50)
+            .map(|f| error(&tracking.links[1].poses[f].unwrap()))
+            .collect();
+        let rms = |v: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = v.collect();
+            (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+        };
+        let single_rad = rms(&mut single.iter().map(|e| e.0));
+        let single_m = rms(&mut single.iter().map(|e| e.1));
+        for frame in [0, 20, 45] {
+            let rest = super::parent_pose_at_rest(&tracking, 1, Some(&door), frame).unwrap();
+            let (rest_rad, rest_m) = error(&rest);
+            assert!(
+                rest_rad < 0.3 * single_rad && rest_m < 0.6 * single_m,
+                "frame {frame}: {:.3}° and {:.2} mm off (one frame: {:.3}° and {:.2} mm RMS)",
+                rest_rad.to_degrees(),
+                rest_m * 1e3,
+                single_rad.to_degrees(),
+                single_m * 1e3
+            );
+        }
+        // Where the door moves, or has no fit, the frame set's own pose.
+        let moving = 75;
+        assert_eq!(
+            super::parent_pose_at_rest(&tracking, 1, Some(&door), moving),
+            tracking.links[1].poses[moving]
+        );
+        assert_eq!(
+            super::parent_pose_at_rest(&tracking, 1, None, 0),
+            tracking.links[1].poses[0]
+        );
     }
 }
