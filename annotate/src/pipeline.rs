@@ -176,11 +176,11 @@ struct Candidate {
 }
 
 /// A movable parent's pose at `frame`: the mean (as [`static_pose`]) of its poses over the
-/// frame sets about `frame` in which its fitted state stays within [`REST_STATE_SIGMAS`] of
-/// its 1σ of the state there, since one frame set's pose of a door is off by its full
-/// tracking noise and every joint labelled on the door would carry it (fridge-0002's
-/// door-in-door: 0.72° off for a 1σ of 0.05° on the door). That frame set's pose alone where
-/// the parent's fit does not cover it.
+/// run of frame sets about `frame` in which its fitted state stays within
+/// [`REST_STATE_SIGMAS`] state 1σ of its state there. One frame set's pose of a door is off
+/// by the door's full tracking noise, and every joint labelled on the door would carry it
+/// (fridge-0002's door-in-door: 0.72° off for a 1σ of 0.05°). That frame set's pose alone
+/// where the parent's fit does not cover it.
 fn parent_pose_at_rest(
     tracking: &Tracking,
     parent: usize,
@@ -994,12 +994,10 @@ mod tests {
         let single: Vec<(f64, f64)> = (0..50)
             .map(|f| error(&tracking.links[1].poses[f].unwrap()))
             .collect();
-        let rms = |v: &mut dyn Iterator<Item = f64>| {
-            let v: Vec<f64> = v.collect();
-            (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+        let rms = |part: fn(&(f64, f64)) -> f64| {
+            (single.iter().map(|e| part(e).powi(2)).sum::<f64>() / single.len() as f64).sqrt()
         };
-        let single_rad = rms(&mut single.iter().map(|e| e.0));
-        let single_m = rms(&mut single.iter().map(|e| e.1));
+        let (single_rad, single_m) = (rms(|e| e.0), rms(|e| e.1));
         for frame in [0, 20, 45] {
             let rest = super::parent_pose_at_rest(&tracking, 1, Some(&door), frame).unwrap();
             let (rest_rad, rest_m) = error(&rest);

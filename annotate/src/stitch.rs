@@ -1020,7 +1020,7 @@ mod tests {
     /// hinge tilted by 1.5°), and its fit pins the axis best, so the stitched joint follows
     /// it; the front's own fit lies far outside its 1σ of that joint. The least 1σ grows by
     /// the Birge ratio to the size of the disagreement, where their combination alone claimed
-    /// half of it.
+    /// under a third of the error.
     #[test]
     fn a_stitched_sigma_grows_where_the_groups_own_fits_disagree_with_the_stitched_joint() {
         let (mut tracking, axis, _) =
@@ -1054,21 +1054,8 @@ mod tests {
         // seen; the fit over the stitched track, which takes the inner group's placement
         // (made through the front's hinge) as known, claimed 0.14° for an axis 2.0° off.
         let (mut tracking, _, _) = door_take(&inner_markers_on_the_door());
-        let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
-        let options = FitOptions::default();
-        let own = |poses: &[Option<Transform<Camera, Link>>], centroid: Point3<f64>| {
-            let relative = relative_poses(&tracking, 0, poses);
-            let (_, fit) = fit_relative(&relative, &[], centroid, &times_ns, &options)
-                .unwrap()
-                .unwrap();
-            assert_eq!(fit.kind, JointKind::Revolute);
-            fit.axis.unwrap()
-        };
-        let door = &tracking.links[1];
-        let front = own(&door.poses, centroid_m(door.link_from_marker.values()));
-        let group = &door.detached[0];
-        let inner = own(&group.poses, centroid_m(group.group_from_marker.values()));
-        stitch_detached_groups(&mut tracking, &options).unwrap();
+        let (front, inner) = own_fits(&tracking);
+        stitch_detached_groups(&mut tracking, &FitOptions::default()).unwrap();
         assert!(tracking.links[1].detached.is_empty());
         let floor = tracking.links[1]
             .stitched_sigma
