@@ -16,8 +16,8 @@ use crate::labels::{
     TakeInfo,
 };
 use crate::{
-    AnnotateError, FitOptions, JointFit, JointKind, PoseSigma, PoseTrack, TrackOptions, Tracking,
-    fit_joint, stitch_detached_groups, track_take,
+    AnnotateError, FitOptions, JointFit, JointKind, PoseSigma, PoseTrack, StitchedSigma,
+    TrackOptions, Tracking, fit_joint, stitch_detached_groups, track_take,
 };
 
 /// How a take is annotated.
@@ -37,6 +37,10 @@ pub struct AnnotateOptions {
     pub weak_bic_margin: f64,
     /// Warn when more than this share of a joint's samples are outliers.
     pub max_outlier_fraction: f64,
+    /// Warn when a link's marker groups, stitched through its joint, lie further from the
+    /// stitched joint than this many of their own 1σ (RMS: the Birge ratio its 1σ is
+    /// scaled by, [`crate::StitchedSigma::disagreement`]).
+    pub max_stitch_disagreement: f64,
     /// A movable link is put on another movable link (a rack on a door) when its fit there has
     /// less than this share of the residual of its fit on the base (and no more outliers), or
     /// when it rides on that link (a door-in-door carried by its door: still relative to the
@@ -53,6 +57,7 @@ impl Default for AnnotateOptions {
             max_unseen_gap_s: 1.0,
             weak_bic_margin: 10.0,
             max_outlier_fraction: 0.1,
+            max_stitch_disagreement: 2.0,
             reparent_residual_ratio: 0.5,
         }
     }
@@ -205,6 +210,23 @@ fn parent_pose_at_rest(
         return single;
     }
     static_pose(&rest)
+}
+
+/// The QA warning for a stitched joint whose marker groups' own fits lie further from it
+/// than `max_disagreement` of their 1σ (RMS), if they do.
+pub(crate) fn stitch_warning(
+    joint: &str,
+    stitched: StitchedSigma,
+    max_disagreement: f64,
+) -> Option<String> {
+    (stitched.disagreement > max_disagreement).then(|| {
+        format!(
+            "joint {joint}: the link's marker groups, stitched through the joint, disagree with \
+             it by {:.1} times their own 1σ (RMS); its 1σ is scaled by that (more markers that \
+             the cameras see over the whole motion would pin it)",
+            stitched.disagreement
+        )
+    })
 }
 
 /// How far (in its state's 1σ) a movable parent's state may stray from its state at a frame
@@ -622,6 +644,11 @@ pub fn annotate_take(
                 "joint {name}: weak BIC margin {:.1} to the runner-up model",
                 fit.bic_margin.unwrap_or_default()
             ));
+        }
+        if let Some(w) =
+            stitched.and_then(|s| stitch_warning(&name, s, options.max_stitch_disagreement))
+        {
+            warnings.push(w);
         }
         if fit.outlier_fraction > options.max_outlier_fraction {
             warnings.push(format!(

@@ -225,9 +225,11 @@ fn stitched_sigma(
         }
     }
     let birge = |chi2: f64| (chi2 / count).sqrt().max(1.0);
+    let (axis_birge, anchor_birge) = (birge(axis_chi2), birge(anchor_chi2));
     (axis_information > 0.0).then(|| StitchedSigma {
-        axis_sigma_deg: axis_information.sqrt().recip().to_degrees() * birge(axis_chi2),
-        anchor_sigma_mm: anchor_information.sqrt().recip() * 1e3 * birge(anchor_chi2),
+        axis_sigma_deg: axis_information.sqrt().recip().to_degrees() * axis_birge,
+        anchor_sigma_mm: anchor_information.sqrt().recip() * 1e3 * anchor_birge,
+        disagreement: axis_birge.max(anchor_birge),
     })
 }
 
@@ -1046,6 +1048,14 @@ mod tests {
             "{err:.3}° off, 1σ {stitched_sigma:.3}° (least {:.3}°, combined {combined:.3}°)",
             floor.axis_sigma_deg
         );
+        // The QA warns of it (`AnnotateOptions::max_stitch_disagreement`).
+        assert!(floor.disagreement > 1.5, "{}", floor.disagreement);
+        let warning = crate::pipeline::stitch_warning("base_to_door", floor, 1.5);
+        assert!(
+            warning.is_some_and(|w| w.contains("base_to_door") && w.contains("disagree")),
+            "no warning"
+        );
+        assert!(crate::pipeline::stitch_warning("base_to_door", floor, 10.0).is_none());
     }
 
     #[test]

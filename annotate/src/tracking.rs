@@ -256,6 +256,11 @@ pub struct StitchedSigma {
     pub axis_sigma_deg: f64,
     /// Anchor 1σ at the stitched track's anchor, millimetres.
     pub anchor_sigma_mm: f64,
+    /// How far the groups' own fits lie from the stitched joint: the larger of the axis's and
+    /// the anchor's Birge ratio (RMS distance in the groups' own 1σ; at least 1). 0 in
+    /// trackings written before it.
+    #[serde(default)]
+    pub disagreement: f64,
 }
 
 /// A group of a link's markers tracked on its own ([`LinkTracking::detached`]).
