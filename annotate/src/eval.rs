@@ -6,6 +6,7 @@ use nalgebra::{Point3, Vector3};
 use pokenet_sim::GroundTruth;
 use serde::{Deserialize, Serialize};
 
+use crate::fit::point_line_distance;
 use crate::{JointKind, Labels};
 
 /// One labelled joint against its true joint.
@@ -48,12 +49,6 @@ pub struct TakeEval {
     pub order_ok: Option<bool>,
     /// Per true joint.
     pub joints: Vec<JointEval>,
-}
-
-/// Distance from point `p` to the line through `a` along unit `d`.
-fn point_line_distance(p: &Point3<f64>, a: &Point3<f64>, d: &Vector3<f64>) -> f64 {
-    let v = p - a;
-    (v - d * v.dot(d)).norm()
 }
 
 /// Mean |state error| over a label's inlier frames (radians or metres). The truth is taken

@@ -1025,6 +1025,12 @@ fn fit_candidate(kind: JointKind, ctx: &Context<'_>, rng: &mut ChaCha8Rng) -> Op
     })
 }
 
+/// Distance from point `p` to the line through `a` along unit `d`.
+pub(crate) fn point_line_distance(p: &Point3<f64>, a: &Point3<f64>, d: &Vector3<f64>) -> f64 {
+    let v = p - a;
+    (v - d * v.dot(d)).norm()
+}
+
 /// The point of the model's axis line nearest `centroid`.
 fn anchor_of(
     m: &Model,
@@ -1163,8 +1169,8 @@ fn jackknife_in_runs(fit: &Fitted, ctx: &Context<'_>, ordered: &[usize]) -> (f64
         let angle = pokenet_geom::safe_acos(a.dot(&axis));
         let anchor = anchor_of(&model, &fit.centroid, &ctx.reference_in_child);
         // Distance of the refit's anchor from the full fit's axis line.
-        let d = anchor - full_anchor;
-        let off_line = (d - axis * d.dot(&axis)).norm();
+        let off_line =
+            point_line_distance(&Point3::from(anchor), &Point3::from(full_anchor), &axis);
         if angle.is_finite() && off_line.is_finite() {
             sum_axis += angle * angle;
             sum_anchor += off_line * off_line;

@@ -48,6 +48,7 @@ use nalgebra::{DMatrix, DVector, Isometry3, Point3, Translation3, Unit, UnitQuat
 use pokenet_geom::Transform;
 use pokenet_geom::frame::{Camera, Link, Marker};
 
+use crate::fit::point_line_distance;
 use crate::pipeline::{MIN_FIT_FRAMES, centroid_m, fit_relative, relative_poses, static_pose};
 use crate::{AnnotateError, FitOptions, JointFit, JointKind, StitchedSigma, Tracking};
 
@@ -64,8 +65,8 @@ const STRONG_TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// A group moves clearly when its track moves at least this many times the least motion of
 /// a joint; the group that gives the joint model is one that moves clearly, where any does.
 pub const CLEAR_MOTION: f64 = 3.0;
-/// A group's clear turn takes the model from the link's own markers that only slide where its
-/// axis is known to within this (1σ), degrees.
+/// A group's clear turn takes the model from groups that only slide where its axis is known
+/// to within this (1σ), degrees.
 const CLEAR_TURN_MAX_SIGMA_DEG: f64 = 2.0;
 /// Samples on each side of a hand-over that tie its states, at most.
 const SIDE_SAMPLES: usize = 6;
@@ -217,8 +218,7 @@ fn stitched_sigma(
             axis_information += axis_rad.powi(-2);
             anchor_information += anchor_m.powi(-2);
             let angle_rad = pokenet_geom::safe_acos(axis.direction.dot(direction).abs());
-            let off = anchor - axis.anchor_m;
-            let off_line_m = (off - axis.direction.into_inner() * off.dot(&axis.direction)).norm();
+            let off_line_m = point_line_distance(anchor, &axis.anchor_m, &axis.direction);
             axis_chi2 += (angle_rad / axis_rad).powi(2);
             anchor_chi2 += (off_line_m / anchor_m).powi(2);
             count += 1.0;
@@ -661,14 +661,9 @@ fn stitch_link(
             .fit
             .as_ref()
             .and_then(|(_, f)| f.axis.as_ref())
-            .filter(|_| moves_clearly)
-            .map_or(f64::NEG_INFINITY, |a| {
-                if a.axis_sigma_deg.is_finite() {
-                    -a.axis_sigma_deg
-                } else {
-                    f64::NEG_INFINITY
-                }
-            });
+            .map(|a| -a.axis_sigma_deg)
+            .filter(|s| moves_clearly && s.is_finite())
+            .unwrap_or(f64::NEG_INFINITY);
         let key = (count, no_slide_beside_turn, moves_clearly, sharpness, score);
         // In that order (no NaN: an unknown 1σ is −∞ sharp).
         if best.as_ref().is_none_or(|(_, k, _)| key > *k) {
