@@ -15,6 +15,7 @@ use crate::labels::{
     InputFile, JointLabel, LABELS_SCHEMA, LABELS_VERSION, Labels, LinkLabel, OperationLabel, Qa,
     TakeInfo,
 };
+use crate::stitch::{motion, relative_state};
 use crate::{
     AnnotateError, FitOptions, JointFit, JointKind, PoseSigma, PoseTrack, StitchedSigma,
     TrackOptions, Tracking, fit_joint, stitch_detached_groups, track_take,
@@ -46,6 +47,10 @@ pub struct AnnotateOptions {
     /// when it rides on that link (a door-in-door carried by its door: still relative to the
     /// door while the door swings; the door's pose noise makes that fit's residual larger).
     pub reparent_residual_ratio: f64,
+    /// Rounds in which each movable link's markers are placed again through its fitted
+    /// joint and the link tracked and fitted again (see [`refit_through_joints`]); 0 keeps
+    /// the tracking's constellations.
+    pub joint_constellation_rounds: usize,
 }
 
 impl Default for AnnotateOptions {
@@ -59,6 +64,7 @@ impl Default for AnnotateOptions {
             max_outlier_fraction: 0.1,
             max_stitch_disagreement: 2.0,
             reparent_residual_ratio: 0.5,
+            joint_constellation_rounds: 2,
         }
     }
 }
@@ -179,6 +185,178 @@ struct Candidate {
     frames: Vec<usize>,
     fit: JointFit,
 }
+
+/// `reference_from_child` per frame set as a joint predicts it, `J(θ) · X` on the parent's
+/// pose: the joint fitted to the frame sets that see the link's most often seen marker
+/// (`core`, where some do not), else the candidate's; `X` the child's pose at state zero
+/// (the mean over that fit's inliers of `J(θ)⁻¹ · parent_from_child`); `θ` that fit's state
+/// at its inliers and, at the frame sets with a pose that it left out, the state of the
+/// pose's turn about the axis (revolute) or travel along it (prismatic) from `X`, which a
+/// marker placed off by a shift leaves as it is. `None` at the fit's outliers and where the
+/// joint or the parent's pose is unknown.
+fn predicted_poses(
+    tracking: &Tracking,
+    child: usize,
+    c: &Candidate,
+    core: Option<&[bool]>,
+    options: &FitOptions,
+) -> Result<Option<Vec<Option<Isometry3<f64>>>>, AnnotateError> {
+    let relative = relative_poses(tracking, c.parent, &tracking.links[child].poses);
+    let core_fit = match core {
+        Some(core) => {
+            let masked: Vec<Option<Isometry3<f64>>> = relative
+                .iter()
+                .zip(core)
+                .map(|(p, &seen)| p.filter(|_| seen))
+                .collect();
+            let centroid = centroid_m(tracking.links[child].link_from_marker.values());
+            let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+            fit_relative(&masked, &[], centroid, &times_ns, options)?
+                .filter(|(_, fit)| fit.kind == c.fit.kind)
+        }
+        None => None,
+    };
+    let (frames, fit) = core_fit
+        .as_ref()
+        .map_or((&c.frames, &c.fit), |(frames, fit)| (frames, fit));
+    let Some(axis) = fit.axis.as_ref() else {
+        return Ok(None);
+    };
+    let mut states: Vec<Option<f64>> = vec![None; relative.len()];
+    for (s, &f) in frames.iter().enumerate() {
+        if fit.inliers[s] {
+            states[f] = Some(fit.states[s]);
+        }
+    }
+    let at_zero: Vec<Isometry3<f64>> = states
+        .iter()
+        .zip(&relative)
+        .filter_map(|(q, p)| Some(motion(fit, (*q)?)?.inverse() * (*p)?))
+        .collect();
+    let Some(x) = crate::tracking::mean_pose(&at_zero) else {
+        return Ok(None);
+    };
+    if core_fit.is_some() {
+        let mut in_fit = vec![false; relative.len()];
+        for &f in frames {
+            in_fit[f] = true;
+        }
+        for ((q, p), in_fit) in states.iter_mut().zip(&relative).zip(in_fit) {
+            if let (false, Some(p)) = (in_fit, p) {
+                *q = Some(relative_state(fit.kind, &axis.direction, &x, p));
+            }
+        }
+    }
+    let parent = &tracking.links[c.parent];
+    let still = (c.parent == 0)
+        .then(|| static_pose(&parent.poses))
+        .flatten();
+    let mut predicted = vec![None; tracking.frames.len()];
+    for (f, q) in states.iter().enumerate() {
+        let Some(j) = q.and_then(|q| motion(fit, q)) else {
+            continue;
+        };
+        if let Some(p) = still.as_ref().or(parent.poses[f].as_ref()) {
+            predicted[f] = Some(p.isometry() * j * x);
+        }
+    }
+    Ok(Some(predicted))
+}
+
+/// Places each movable link's markers again through its fitted joint, tracks the link again
+/// and refits its joint, `rounds` times. A marker seen alone in many frame sets (a door's
+/// front marker while it is shut) keeps the tracking's placement, which the few views it
+/// shares with the others set, and an error there moves the link's track by a fixed offset
+/// wherever it is seen alone: the joint then fits two tracks at once (fridge-0024's door:
+/// 3.3 mm residual RMS, the anchor 13.6 mm off). The joint's poses are made from every frame
+/// set, so the views of such a marker against them place it by the motion of all the others
+/// ([`crate::tracking::retrack_link`]).
+///
+/// The new track is kept only where it fits the images about as well as before and the
+/// joint clearly better: its median reprojection RMS at most [`RETRACK_MAX_RMS_RATIO`] of
+/// the old one (plus [`RETRACK_RMS_SLACK_PX`]), its joint of the same type with at most
+/// [`RETRACK_MAX_RESIDUAL_RATIO`] of the old residual RMS. A marker placed wrong by the
+/// poses of a wrong joint puts the views it shares with the others off, or the joint's
+/// track. Left alone: links stitched from detached groups (placed through their joint
+/// already, from the group that pins it best; placed again from the most seen marker's,
+/// dishwasher-0004's door went 0.52° → 1.08° off for a residual 61 % smaller) and links
+/// another link's joint is fitted on (their poses are that joint's reference: fridge-0002's
+/// door-in-door went 0.11° → 0.72° off when its door's track improved). A kept refit's 1σ
+/// is no smaller than the one of the fit it started from: placed by that joint, the track
+/// agrees with it beyond what its data tell (fridge-0024's door: the anchor 11.3 mm off for
+/// a 1σ of 1.7 mm, 4.0 mm before).
+fn refit_through_joints(
+    tracking: &mut Tracking,
+    movable: &[usize],
+    chosen: &mut [Option<Candidate>],
+    rounds: usize,
+    options: &FitOptions,
+) -> Result<(), AnnotateError> {
+    let median_rms = |link: &crate::LinkTracking| {
+        let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
+        crate::fit::median(&mut rms)
+    };
+    let parents: Vec<usize> = chosen.iter().flatten().map(|c| c.parent).collect();
+    for _ in 0..rounds {
+        for (k, &child) in movable.iter().enumerate() {
+            let Some(c) = &chosen[k] else { continue };
+            if tracking.links[child].stitched_sigma.is_some() || parents.contains(&child) {
+                continue;
+            }
+            let core = crate::tracking::frames_seeing_its_most_seen_marker(tracking, child);
+            let Some(predicted) = predicted_poses(tracking, child, c, core.as_deref(), options)?
+            else {
+                continue;
+            };
+            let before = tracking.links[child].clone();
+            if !crate::tracking::retrack_link(tracking, child, &predicted) {
+                continue;
+            }
+            let images_fit = median_rms(&tracking.links[child])
+                <= RETRACK_MAX_RMS_RATIO * median_rms(&before) + RETRACK_RMS_SLACK_PX;
+            let refit = fit_on(tracking, c.parent, child, options)?;
+            match refit {
+                Some(mut refit)
+                    if images_fit
+                        && refit.fit.kind == c.fit.kind
+                        && refit.fit.residual_rms_mm
+                            <= RETRACK_MAX_RESIDUAL_RATIO * c.fit.residual_rms_mm =>
+                {
+                    // The markers were placed by the joint the refit is fitted to, so its
+                    // track agrees with that joint more than its data alone would: its 1σ
+                    // claims no less than the fit it started from.
+                    if let (Some(new), Some(old)) = (refit.fit.axis.as_mut(), c.fit.axis.as_ref()) {
+                        new.axis_sigma_deg = new.axis_sigma_deg.max(old.axis_sigma_deg);
+                        new.anchor_sigma_mm = new.anchor_sigma_mm.max(old.anchor_sigma_mm);
+                    }
+                    chosen[k] = Some(refit);
+                }
+                _ => tracking.links[child] = before,
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Largest ratio of a link's median reprojection RMS tracked again through its joint to the
+/// tracking's own for the new track to be kept ([`refit_through_joints`]): a marker placed
+/// better leaves the views it shares with the others fitting about as well or better
+/// (fridge-0024's door: 1.1 % worse, for a joint residual a third smaller and the anchor
+/// 13.6 → 11.3 mm off), and 2 % leaves room for the corners' noise.
+const RETRACK_MAX_RMS_RATIO: f64 = 1.02;
+
+/// What a median reprojection RMS may grow by beyond [`RETRACK_MAX_RMS_RATIO`] on a link
+/// tracked again, pixels: frame sets whose views are fitted anew (a start or a planar
+/// solution chosen differently) move a median of a few hundredths of a pixel by a few
+/// thousandths.
+const RETRACK_RMS_SLACK_PX: f64 = 0.002;
+
+/// Largest ratio of the joint's residual RMS on a link tracked again through it to the one
+/// before for the new track to be kept ([`refit_through_joints`]). The refit places markers
+/// by the joint, so its track fits the joint a little better wherever its poses move: only a
+/// clear gain shows that two tracks had been fitted at once (storage_furniture-0020's right
+/// door: 1.7 % less residual, for an axis 0.15° → 0.47° off).
+const RETRACK_MAX_RESIDUAL_RATIO: f64 = 0.95;
 
 /// A movable parent's pose at `frame`: the mean (as [`static_pose`]) of its poses over the
 /// run of frame sets about `frame` in which its fitted state stays within
@@ -526,6 +704,13 @@ pub fn annotate_take(
             chosen[k] = on_base[k].take();
         }
     }
+    refit_through_joints(
+        &mut tracking,
+        &movable,
+        &mut chosen,
+        options.joint_constellation_rounds,
+        &options.fit,
+    )?;
     // Labels.
     let name_of = |i: usize| tracking.links[i].name.clone();
     let mut links = Vec::new();
@@ -987,6 +1172,7 @@ mod tests {
             corner_inset_px: BTreeMap::new(),
             corner_inset_left_px: BTreeMap::new(),
             warnings: Vec::new(),
+            views: None,
         };
         (tracking, camera_from_door)
     }
@@ -1047,5 +1233,53 @@ mod tests {
             super::parent_pose_at_rest(&tracking, 1, None, 0),
             tracking.links[1].poses[0]
         );
+    }
+
+    /// fridge-0024's door: the marker seen alone while the door is near shut was placed
+    /// wrong by the few views it shares with the other, and the frame sets it alone is seen in
+    /// are off by as much; the joint fitted to both parts of the track lies between them.
+    /// Placed again through the joint and tracked and fitted again, the door's track is one
+    /// motion and the joint lies on the hinge.
+    #[test]
+    fn a_door_marker_seen_alone_while_shut_is_placed_through_the_joint() {
+        let (mut tracking, axis, hinge, _) =
+            crate::tracking::synthetic::door_with_a_misplaced_marker(0.02);
+        let options = crate::FitOptions::default();
+        let errors = |c: &super::Candidate, tracking: &crate::Tracking| {
+            let camera_from_base = static_pose(&tracking.links[0].poses).unwrap();
+            let a = c.fit.axis.as_ref().unwrap();
+            let direction = camera_from_base.transform_vector(&a.direction.into_inner());
+            let anchor = camera_from_base.transform_point(&a.anchor_m);
+            let angle =
+                pokenet_geom::safe_acos(direction.dot(&axis.into_inner()).abs()).to_degrees();
+            let off_mm = crate::fit::point_line_distance(&anchor, &hinge, &axis.into_inner()) * 1e3;
+            (angle, off_mm, c.fit.residual_rms_mm)
+        };
+        let fit = super::fit_on(&tracking, 0, 1, &options).unwrap().unwrap();
+        let before = errors(&fit, &tracking);
+        let mut chosen = vec![Some(fit)];
+        super::refit_through_joints(&mut tracking, &[1], &mut chosen, 2, &options).unwrap();
+        let after = errors(chosen[0].as_ref().unwrap(), &tracking);
+        // Measured: 0.19° / 27.9 mm / 4.76 mm before, 0.13° / 0.78 mm / 0.34 mm after.
+        assert!(before.1 > 3.0 && before.2 > 1.0, "{before:?}");
+        assert!(
+            after.0 < 0.3 && after.1 < 2.0 && after.2 < 0.5,
+            "{after:?} against {before:?}"
+        );
+        // Without rounds the tracking is left alone.
+        let (mut untouched, ..) = crate::tracking::synthetic::door_with_a_misplaced_marker(0.02);
+        let fit = super::fit_on(&untouched, 0, 1, &options).unwrap().unwrap();
+        let poses = untouched.links[1].poses.clone();
+        super::refit_through_joints(&mut untouched, &[1], &mut [Some(fit)], 0, &options).unwrap();
+        assert_eq!(untouched.links[1].poses, poses);
+        // Nor is a link stitched from detached groups (placed through its joint already).
+        untouched.links[1].stitched_sigma = Some(crate::StitchedSigma {
+            axis_sigma_deg: 0.1,
+            anchor_sigma_mm: 1.0,
+            disagreement: 1.0,
+        });
+        let fit = super::fit_on(&untouched, 0, 1, &options).unwrap().unwrap();
+        super::refit_through_joints(&mut untouched, &[1], &mut [Some(fit)], 2, &options).unwrap();
+        assert_eq!(untouched.links[1].poses, poses);
     }
 }

@@ -234,7 +234,7 @@ fn stitched_sigma(
 }
 
 /// The joint's motion `J(q)` in the parent frame.
-fn motion(fit: &JointFit, q: f64) -> Option<Isometry3<f64>> {
+pub(crate) fn motion(fit: &JointFit, q: f64) -> Option<Isometry3<f64>> {
     let axis = fit.axis.as_ref()?;
     match fit.kind {
         JointKind::Rigid => None,
@@ -261,7 +261,7 @@ fn motion_score(fit: &JointFit, options: &FitOptions) -> f64 {
 
 /// A piece's state relative to its pose `reference`, along the joint's axis: its rotation
 /// about the axis (revolute) or its travel along it (prismatic).
-fn relative_state(
+pub(crate) fn relative_state(
     kind: JointKind,
     axis: &Unit<Vector3<f64>>,
     reference: &Isometry3<f64>,
@@ -884,6 +884,7 @@ mod tests {
             corner_inset_px: BTreeMap::new(),
             corner_inset_left_px: BTreeMap::new(),
             warnings: Vec::new(),
+            views: None,
         };
         (tracking, axis, hinge)
     }

@@ -56,6 +56,12 @@
 //!    first on every 3rd frame set, then on all ([`Tracking::corner_inset_px`],
 //!    [`Tracking::corner_inset_left_px`]).
 //!
+//! 8. **Through the joint** (the pipeline's, once a link's joint is fitted): the views stay in
+//!    memory with the [`Tracking`] (not serialised), and `retrack_link` refits every marker of
+//!    a link against the poses its joint predicts, then tracks the link again. Step 6 holds
+//!    a marker seen alone in many frame sets where its few shared views put it, since those
+//!    frame sets' poses were made from its own placement; the joint's poses are not.
+//!
 //! No pose is invented: a link without an accepted view in a frame set is `None` there.
 //!
 //! # Conventions
@@ -165,6 +171,34 @@ pub struct Tracking {
     /// What the caller should know (markers left out, unknown ids, a link never seen, a
     /// truncated take).
     pub warnings: Vec<String>,
+    /// The marker views the links were tracked from, kept in memory so that a link can be
+    /// tracked again with a constellation its joint placed ([`retrack_link`]). Not
+    /// serialised: `None` in a tracking read from a file or built by hand.
+    #[serde(skip)]
+    pub(crate) views: Option<Arc<TakeViews>>,
+}
+
+/// A take's marker views per link, as [`track_take`] tracked them (corner insets applied).
+pub(crate) struct TakeViews {
+    cameras: Vec<ColourCamera>,
+    times_s: Vec<f64>,
+    max_px: f64,
+    reference_from_rig: Isometry3<f64>,
+    /// Per link: its markers and its views per frame set.
+    links: Vec<LinkViews>,
+}
+
+/// One link's markers (id, side in metres) and its views per frame set.
+type LinkViews = (Vec<(u32, f64)>, Vec<Vec<Observation>>);
+
+impl std::fmt::Debug for TakeViews {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TakeViews")
+            .field("cameras", &self.cameras.len())
+            .field("frame_sets", &self.times_s.len())
+            .field("links", &self.links.len())
+            .finish_non_exhaustive()
+    }
 }
 
 #[cfg(test)]
@@ -2130,18 +2164,18 @@ fn velocities(poses: &[Option<Isometry3<f64>>], times_s: &[f64]) -> Vec<Velocity
         .collect()
 }
 
-/// Refits every non-anchor marker's `link_from_marker` over all its kept views, link poses
-/// fixed.
+/// Refits the `link_from_marker` of every marker but `anchor` (of all where `None`) over all
+/// its views in the frame sets with a link pose (`rig_from_link`), those poses fixed.
 fn refine_constellation(
     input: &LinkInput<'_>,
     constellation: &mut BTreeMap<u32, Isometry3<f64>>,
-    anchor: u32,
-    fits: &[Option<Fit>],
+    anchor: Option<u32>,
+    rig_from_link: &[Option<Isometry3<f64>>],
     velocities: &[Velocity],
 ) {
     let ids: Vec<u32> = constellation.keys().copied().collect();
     for id in ids {
-        if id == anchor {
+        if Some(id) == anchor {
             continue;
         }
         let Some(&(_, side_m)) = input.markers.iter().find(|m| m.0 == id) else {
@@ -2149,12 +2183,12 @@ fn refine_constellation(
         };
         let mut terms = Vec::new();
         for (f, observations) in input.frames.iter().enumerate() {
-            let Some(fit) = &fits[f] else { continue };
+            let Some(x) = &rig_from_link[f] else { continue };
             for o in observations.iter().filter(|o| o.marker == id) {
                 let cam = &input.cameras[o.camera];
                 terms.push(Term {
                     intrinsics: cam.intrinsics,
-                    left: cam.camera_from_rig * fit.x * small_motion(&(velocities[f] * o.offset_s)),
+                    left: cam.camera_from_rig * x * small_motion(&(velocities[f] * o.offset_s)),
                     right: Isometry3::identity(),
                     points_m: marker_corners_m(side_m),
                     pixels_px: o.corners_px,
@@ -2223,7 +2257,7 @@ fn track_constellation(
         let poses: Vec<Option<Isometry3<f64>>> =
             fits.iter().map(|f| f.as_ref().map(|f| f.x)).collect();
         let vel = velocities(&poses, &input.times_s);
-        refine_constellation(input, constellation, anchor, &fits, &vel);
+        refine_constellation(input, constellation, Some(anchor), &poses, &vel);
         let last = round + 1 == ROUNDS;
         let (f, fl, rj, ins) = pose_pass(input, constellation, &vel, &poses, input.max_px, last);
         fits = f;
@@ -2622,9 +2656,11 @@ pub fn track_take(
                     cameras: &cameras,
                     max_px: options.max_reprojection_px,
                 };
-                Ok(track_link(&input))
+                let result = track_link(&input);
+                Ok((result, (input.markers, input.frames)))
             })
-            .collect::<Result<Vec<LinkResult>, AnnotateError>>()
+            .collect::<Result<Vec<_>, AnnotateError>>()
+            .map(|r| r.into_iter().unzip::<_, _, Vec<LinkResult>, Vec<_>>())
     };
     // The cameras' corner insets, from the views fused across cameras: while they change, the
     // corners are corrected and the links tracked again. First on every `INSET_STRIDE`-th
@@ -2635,18 +2671,19 @@ pub fn track_take(
         let sampled: Vec<SetDetections> = sets.iter().step_by(stride).cloned().collect();
         let sampled_times_s: Vec<f64> = times_s.iter().step_by(stride).copied().collect();
         for _ in 0..MAX_INSET_ROUNDS {
-            let results = track_links(&sampled, &sampled_times_s, &inset_px)?;
+            let (results, _) = track_links(&sampled, &sampled_times_s, &inset_px)?;
             if !update_insets(&mut inset_px, &results) {
                 break;
             }
         }
     }
     let mut results = Vec::new();
+    let mut link_views = Vec::new();
     // The insets the kept results were tracked with (the last round's update is not applied).
     let mut applied_px = inset_px.clone();
     for round in 0..MAX_INSET_ROUNDS {
         applied_px.clone_from(&inset_px);
-        results = track_links(&sets, &times_s, &inset_px)?;
+        (results, link_views) = track_links(&sets, &times_s, &inset_px)?;
         if !update_insets(&mut inset_px, &results) || round + 1 == MAX_INSET_ROUNDS {
             break;
         }
@@ -2735,7 +2772,143 @@ pub fn track_take(
             .collect(),
         links,
         warnings,
+        views: Some(Arc::new(TakeViews {
+            cameras,
+            times_s,
+            max_px: options.max_reprojection_px,
+            reference_from_rig,
+            links: link_views,
+        })),
     })
+}
+
+/// Per frame set, whether the most often seen marker of `link`'s constellation is seen in it
+/// (by any camera); `None` without the take's views ([`Tracking::views`]) or a constellation
+/// of two markers at least. Where every frame set that sees the link sees it, `None` too:
+/// then no frame set's pose comes from the other markers alone.
+pub(crate) fn frames_seeing_its_most_seen_marker(
+    tracking: &Tracking,
+    link: usize,
+) -> Option<Vec<bool>> {
+    let views = tracking.views.as_ref()?;
+    let (_, frames) = views.links.get(link)?;
+    let placed = &tracking.links[link].link_from_marker;
+    if placed.len() < 2 {
+        return None;
+    }
+    let seeing = |id: u32| -> Vec<bool> {
+        frames
+            .iter()
+            .map(|obs| obs.iter().any(|o| o.marker == id))
+            .collect()
+    };
+    let most = placed.keys().copied().max_by_key(|&id| {
+        (
+            seeing(id).iter().filter(|s| **s).count(),
+            std::cmp::Reverse(id),
+        )
+    })?;
+    let core = seeing(most);
+    let posed = &tracking.links[link].poses;
+    let without = core
+        .iter()
+        .zip(posed)
+        .filter(|(c, p)| !**c && p.is_some())
+        .count();
+    (without > 0).then_some(core)
+}
+
+/// Tracks `link` again with its constellation placed by the poses its joint predicts,
+/// `reference_from_link` per frame set (`None` where it predicts none): every marker refitted
+/// over all its views with the link at those poses (the link frame then moved to the anchor
+/// marker's new place, so the anchor stays at the identity), then one pass of link poses (as
+/// [`track_take`]'s, velocities from the link's present poses). Returns whether it did: not
+/// without the take's views ([`Tracking::views`]) or a constellation of two markers at least.
+///
+/// The tracking's own refinement holds the link's poses fixed, and where one marker alone
+/// is seen (a door's front marker while it is shut) the pose comes from that marker's own
+/// placement, so those frame sets keep it where it is: fridge-0024's door markers were placed
+/// 26 to 34 mm from each other's truth. Poses of the joint place such a marker by the motion
+/// the others show.
+pub(crate) fn retrack_link(
+    tracking: &mut Tracking,
+    link: usize,
+    reference_from_link: &[Option<Isometry3<f64>>],
+) -> bool {
+    let Some(views) = tracking.views.clone() else {
+        return false;
+    };
+    let Some((markers, frames)) = views.links.get(link) else {
+        return false;
+    };
+    let lt = &tracking.links[link];
+    let mut constellation: BTreeMap<u32, Isometry3<f64>> = lt
+        .link_from_marker
+        .iter()
+        .map(|(id, x)| (*id, *x.isometry()))
+        .collect();
+    let Some(anchor) = constellation
+        .iter()
+        .find(|(_, x)| **x == Isometry3::identity())
+        .map(|(id, _)| *id)
+    else {
+        return false;
+    };
+    if constellation.len() < 2 || frames.len() != reference_from_link.len() {
+        return false;
+    }
+    let input = LinkInput {
+        name: &lt.name,
+        markers: markers.clone(),
+        frames: frames.clone(),
+        times_s: views.times_s.clone(),
+        cameras: &views.cameras,
+        max_px: views.max_px,
+    };
+    let rig_from_reference = views.reference_from_rig.inverse();
+    let present: Vec<Option<Isometry3<f64>>> = lt
+        .poses
+        .iter()
+        .map(|p| p.map(|p| rig_from_reference * p.isometry()))
+        .collect();
+    let predicted: Vec<Option<Isometry3<f64>>> = reference_from_link
+        .iter()
+        .map(|p| p.map(|p| rig_from_reference * p))
+        .collect();
+    let vel = velocities(&present, &input.times_s);
+    refine_constellation(&input, &mut constellation, None, &predicted, &vel);
+    let anchor_from_link = constellation[&anchor].inverse();
+    for x in constellation.values_mut() {
+        *x = anchor_from_link * *x;
+    }
+    constellation.insert(anchor, Isometry3::identity());
+    let previous: Vec<Option<Isometry3<f64>>> = present
+        .iter()
+        .map(|p| p.map(|p| p * anchor_from_link.inverse()))
+        .collect();
+    let (fits, flips, rejected, _) =
+        pose_pass(&input, &constellation, &vel, &previous, input.max_px, true);
+    let lt = &mut tracking.links[link];
+    lt.poses = fits
+        .iter()
+        .map(|f| {
+            f.as_ref()
+                .map(|f| Transform::from_isometry(views.reference_from_rig * f.x))
+        })
+        .collect();
+    lt.rms_px = fits.iter().map(|f| f.as_ref().map(|f| f.rms_px)).collect();
+    lt.sigma_per_px = fits
+        .iter()
+        .map(|f| f.as_ref().and_then(|f| f.sigma_per_px))
+        .collect();
+    lt.link_from_marker = constellation
+        .iter()
+        .map(|(id, x)| (*id, Transform::from_isometry(*x)))
+        .collect();
+    lt.frames_seen = lt.poses.iter().flatten().count();
+    lt.flips_corrected = flips;
+    lt.markers_rejected = rejected;
+    true
 }
 
 /// Moves each camera's corner inset by what the views fused across cameras in `results` still
@@ -2899,20 +3072,8 @@ pub fn check_recording(
 
 #[cfg(test)]
 mod tests {
+    use super::synthetic::camera;
     use super::*;
-
-    fn camera() -> CameraIntrinsics {
-        CameraIntrinsics::new(
-            1280,
-            720,
-            900.0,
-            905.0,
-            640.0,
-            360.0,
-            pokenet_geom::BrownConrady::from_slice(&[-0.1, 0.05, 0.001, -0.002, 0.01]).unwrap(),
-        )
-        .unwrap()
-    }
 
     /// Standard normal samples (Box–Muller), seeded.
     fn normal_samples(seed: u64) -> impl FnMut() -> f64 {
@@ -3204,6 +3365,269 @@ mod tests {
 }
 
 /// Detected corners against the renderer's truth on virtual-lab frames.
+/// Trackings made from synthetic marker views, for tests of what is done with them.
+#[cfg(test)]
+pub(crate) mod synthetic {
+    use super::*;
+    use nalgebra::Unit;
+
+    /// The camera of the synthetic views (also the rig and the reference frame), with some
+    /// lens distortion.
+    pub(crate) fn camera() -> CameraIntrinsics {
+        CameraIntrinsics::new(
+            1280,
+            720,
+            900.0,
+            905.0,
+            640.0,
+            360.0,
+            pokenet_geom::BrownConrady::from_slice(&[-0.1, 0.05, 0.001, -0.002, 0.01]).unwrap(),
+        )
+        .unwrap()
+    }
+
+    /// A tracking, the door's axis, a point on it and the door's true poses.
+    pub(crate) type SyntheticDoor = (
+        Tracking,
+        Unit<Vector3<f64>>,
+        Point3<f64>,
+        Vec<Isometry3<f64>>,
+    );
+
+    /// Marker 2 on a door at 1.2 m, its pose in the door (link) frame, whose anchor is marker 1.
+    pub(crate) fn door_from_marker_2() -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(-0.15, 0.06, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.2),
+        )
+    }
+
+    /// A base (marker 9, seen in every frame set) and a door on a vertical hinge (through
+    /// `hinge`, along `axis`, in the camera frame), opened by 0.8 rad over 90 frame sets at
+    /// 15 fps; markers 1 (the link's anchor) and 2, 5 cm, corners jittered by 0.1 px. Marker 2
+    /// alone is seen while the door is near shut (the first 35 frame sets), both for 10, then
+    /// marker 1 alone. The door is tracked by one pose pass with marker 2 placed
+    /// `marker_2_error_m` off (along the door) and is left so: the frame sets it is seen alone
+    /// in are off by as much, as a tracking's are where a marker's few shared views placed it
+    /// wrong. Returns the tracking (with its views), the axis, a point on it and the door's
+    /// true poses ([`SyntheticDoor`]).
+    pub(crate) fn door_with_a_misplaced_marker(marker_2_error_m: f64) -> SyntheticDoor {
+        let k = camera();
+        let cameras = vec![ColourCamera {
+            name: "cam0".into(),
+            intrinsics: k,
+            camera_from_rig: Isometry3::identity(),
+        }];
+        let (k_mat, dist) = cv_camera(&k).unwrap();
+        let side_m = 0.08;
+        let n = 90;
+        let times_s: Vec<f64> = (0..n).map(|f| f as f64 / 15.0).collect();
+        let axis = Vector3::y_axis();
+        let hinge = Point3::new(-0.35, 0.0, 1.2);
+        // Facing the camera: the marker's z (out of its face) towards it.
+        let facing = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let door_at_zero = Isometry3::from_parts(Translation3::new(0.0, 0.0, 1.2), facing);
+        let base_marker = Isometry3::from_parts(Translation3::new(-0.5, 0.25, 1.3), facing);
+        let state = |f: usize| {
+            let u = ((f as f64 - 10.0) / 70.0).clamp(0.0, 1.0);
+            0.8 * u * u * (3.0 - 2.0 * u)
+        };
+        let door = |f: usize| {
+            Isometry3::rotation_wrt_point(UnitQuaternion::from_axis_angle(&axis, state(f)), hinge)
+                * door_at_zero
+        };
+        let mut jitter = {
+            use rand::SeedableRng;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+            move || 0.05 * (rand::Rng::random::<f64>(&mut rng) * 2.0 - 1.0) * 3f64.sqrt()
+        };
+        let mut view = |marker: u32, camera_from_marker: Isometry3<f64>| {
+            let corners_px = marker_corners_m(side_m).map(|p| {
+                let q = k.project(&(camera_from_marker * p)).unwrap();
+                Point2::new(q.x + jitter(), q.y + jitter())
+            });
+            Observation {
+                camera: 0,
+                marker,
+                offset_s: 0.0,
+                corners_px,
+                refined: true,
+                solutions: planar_solutions(&k_mat, &dist, side_m, &corners_px).unwrap(),
+            }
+        };
+        let mut base_frames = Vec::new();
+        let mut door_frames = Vec::new();
+        for f in 0..n {
+            base_frames.push(vec![view(9, base_marker)]);
+            let mut seen = Vec::new();
+            if f < 45 {
+                seen.push(view(2, door(f) * door_from_marker_2()));
+            }
+            if f >= 35 {
+                seen.push(view(1, door(f)));
+            }
+            door_frames.push(seen);
+        }
+        let track = |name: &str,
+                     markers: Vec<(u32, f64)>,
+                     frames: Vec<Vec<Observation>>,
+                     constellation: BTreeMap<u32, Isometry3<f64>>| {
+            let input = LinkInput {
+                name,
+                markers,
+                frames,
+                times_s: times_s.clone(),
+                cameras: &cameras,
+                max_px: 2.0,
+            };
+            let (fits, _, _, _) = pose_pass(
+                &input,
+                &constellation,
+                &vec![Velocity::zeros(); n],
+                &vec![None; n],
+                input.max_px,
+                true,
+            );
+            let link = LinkTracking {
+                name: name.into(),
+                poses: fits
+                    .iter()
+                    .map(|f| f.as_ref().map(|f| Transform::from_isometry(f.x)))
+                    .collect(),
+                rms_px: fits.iter().map(|f| f.as_ref().map(|f| f.rms_px)).collect(),
+                sigma_per_px: fits
+                    .iter()
+                    .map(|f| f.as_ref().and_then(|f| f.sigma_per_px))
+                    .collect(),
+                link_from_marker: constellation
+                    .iter()
+                    .map(|(id, x)| (*id, Transform::from_isometry(*x)))
+                    .collect(),
+                seen_by: BTreeMap::new(),
+                frames_seen: fits.iter().flatten().count(),
+                flips_corrected: 0,
+                markers_rejected: 0,
+                detached: Vec::new(),
+                stitched_sigma: None,
+            };
+            (link, (input.markers, input.frames))
+        };
+        let (base, base_views) = track(
+            "base",
+            vec![(9, side_m)],
+            base_frames,
+            BTreeMap::from([(9, Isometry3::identity())]),
+        );
+        let misplaced = door_from_marker_2() * Translation3::new(marker_2_error_m, 0.0, 0.0);
+        let (door_link, door_views) = track(
+            "door",
+            vec![(1, side_m), (2, side_m)],
+            door_frames,
+            BTreeMap::from([(1, Isometry3::identity()), (2, misplaced)]),
+        );
+        let tracking = Tracking {
+            reference: "cam0".into(),
+            frames: (0..n)
+                .map(|f| TrackedFrame {
+                    index: f,
+                    timestamp_ns: 1_000_000_000 + (times_s[f] * 1e9) as u64,
+                })
+                .collect(),
+            links: vec![base, door_link],
+            corner_inset_px: BTreeMap::new(),
+            corner_inset_left_px: BTreeMap::new(),
+            warnings: Vec::new(),
+            views: Some(Arc::new(TakeViews {
+                cameras,
+                times_s,
+                max_px: 2.0,
+                reference_from_rig: Isometry3::identity(),
+                links: vec![base_views, door_views],
+            })),
+        };
+        (tracking, axis, hinge, (0..n).map(door).collect())
+    }
+
+    /// The tracking's own refinement (link poses fixed) cannot move a marker seen alone in
+    /// most of its views: those views' poses were made from its placement, so they agree with
+    /// it, and the few shared views move it little. Placed through the joint's poses instead,
+    /// it lands where it is.
+    #[test]
+    fn a_marker_seen_mostly_alone_is_placed_by_the_joints_poses_not_by_its_own() {
+        let (mut tracking, _, _, truth) = door_with_a_misplaced_marker(0.02);
+        let views = tracking.views.clone().unwrap();
+        let (markers, frames) = views.links[1].clone();
+        let input = LinkInput {
+            name: "door",
+            markers,
+            frames,
+            times_s: views.times_s.clone(),
+            cameras: &views.cameras,
+            max_px: 2.0,
+        };
+        let n = input.frames.len();
+        let placed_off = |c: &BTreeMap<u32, Isometry3<f64>>| {
+            (c[&2].translation.vector - door_from_marker_2().translation.vector).norm()
+        };
+        let mut own: BTreeMap<u32, Isometry3<f64>> = tracking.links[1]
+            .link_from_marker
+            .iter()
+            .map(|(id, x)| (*id, *x.isometry()))
+            .collect();
+        let tracked: Vec<Option<Isometry3<f64>>> = tracking.links[1]
+            .poses
+            .iter()
+            .map(|p| p.map(|p| *p.isometry()))
+            .collect();
+        refine_constellation(
+            &input,
+            &mut own,
+            Some(1),
+            &tracked,
+            &vec![Velocity::zeros(); n],
+        );
+        let own_off = placed_off(&own);
+        assert!(
+            own_off > 0.015,
+            "refined in place: {:.1} mm off",
+            own_off * 1e3
+        );
+        // The joint's poses: the truth here.
+        let truth: Vec<Option<Isometry3<f64>>> = truth.into_iter().map(Some).collect();
+        let mean_error = |tracking: &Tracking| {
+            (0..35)
+                .map(|f| {
+                    let pose = tracking.links[1].poses[f].unwrap();
+                    pose.isometry().translation.vector - truth[f].unwrap().translation.vector
+                })
+                .sum::<Vector3<f64>>()
+                .norm()
+                / 35.0
+        };
+        let before = mean_error(&tracking);
+        assert!(retrack_link(&mut tracking, 1, &truth));
+        let placed: BTreeMap<u32, Isometry3<f64>> = tracking.links[1]
+            .link_from_marker
+            .iter()
+            .map(|(id, x)| (*id, *x.isometry()))
+            .collect();
+        let joint_off = placed_off(&placed);
+        assert!(
+            joint_off < 0.001,
+            "placed through the joint: {:.2} mm off",
+            joint_off * 1e3
+        );
+        // Marker 2's frame sets follow: the door where it is but for the noise of one view
+        // of one marker (millimetres in depth), no longer 20 mm off all the same way.
+        assert!(before > 0.015, "{:.2} mm", before * 1e3);
+        let after = mean_error(&tracking);
+        assert!(after < 0.001, "{:.2} mm", after * 1e3);
+        // Without its views a tracking cannot be tracked again.
+        tracking.views = None;
+        assert!(!retrack_link(&mut tracking, 1, &truth));
+    }
+}
+
 #[cfg(test)]
 mod corner_accuracy {
     use super::*;
