@@ -203,22 +203,11 @@ fn predicted_poses(
 ) -> Result<Option<Vec<Option<Isometry3<f64>>>>, AnnotateError> {
     let relative = relative_poses(tracking, c.parent, &tracking.links[child].poses);
     let core_fit = match core {
-        Some(core) => {
-            let masked: Vec<Option<Isometry3<f64>>> = relative
-                .iter()
-                .zip(core)
-                .map(|(p, &seen)| p.filter(|_| seen))
-                .collect();
-            let centroid = centroid_m(tracking.links[child].link_from_marker.values());
-            let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
-            fit_relative(&masked, &[], centroid, &times_ns, options)?
-                .filter(|(_, fit)| fit.kind == c.fit.kind)
-        }
+        Some(core) => fit_on_frames(tracking, c.parent, child, Some(core), options)?
+            .filter(|core_fit| core_fit.fit.kind == c.fit.kind),
         None => None,
     };
-    let (frames, fit) = core_fit
-        .as_ref()
-        .map_or((&c.frames, &c.fit), |(frames, fit)| (frames, fit));
+    let Candidate { frames, fit, .. } = core_fit.as_ref().unwrap_or(c);
     let Some(axis) = fit.axis.as_ref() else {
         return Ok(None);
     };
@@ -292,10 +281,6 @@ fn refit_through_joints(
     rounds: usize,
     options: &FitOptions,
 ) -> Result<(), AnnotateError> {
-    let median_rms = |link: &crate::LinkTracking| {
-        let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
-        crate::fit::median(&mut rms)
-    };
     let parents: Vec<usize> = chosen.iter().flatten().map(|c| c.parent).collect();
     for _ in 0..rounds {
         for (k, &child) in movable.iter().enumerate() {
@@ -312,8 +297,8 @@ fn refit_through_joints(
             if !crate::tracking::retrack_link(tracking, child, &predicted) {
                 continue;
             }
-            let images_fit = median_rms(&tracking.links[child])
-                <= RETRACK_MAX_RMS_RATIO * median_rms(&before) + RETRACK_RMS_SLACK_PX;
+            let images_fit = tracking.links[child].median_rms_px()
+                <= RETRACK_MAX_RMS_RATIO * before.median_rms_px() + RETRACK_RMS_SLACK_PX;
             let refit = fit_on(tracking, c.parent, child, options)?;
             match refit {
                 Some(mut refit)
@@ -515,10 +500,28 @@ fn fit_on(
     child: usize,
     options: &FitOptions,
 ) -> Result<Option<Candidate>, AnnotateError> {
+    fit_on_frames(tracking, parent, child, None, options)
+}
+
+/// [`fit_on`] over the frame sets `only` marks (all where `None`).
+fn fit_on_frames(
+    tracking: &Tracking,
+    parent: usize,
+    child: usize,
+    only: Option<&[bool]>,
+    options: &FitOptions,
+) -> Result<Option<Candidate>, AnnotateError> {
     let link = &tracking.links[child];
     let centroid = centroid_m(link.link_from_marker.values());
     let times_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
-    let relative = relative_poses(tracking, parent, &link.poses);
+    let mut relative = relative_poses(tracking, parent, &link.poses);
+    if let Some(only) = only {
+        for (p, &keep) in relative.iter_mut().zip(only) {
+            if !keep {
+                *p = None;
+            }
+        }
+    }
     let sigmas = relative_sigmas(tracking, parent, child);
     Ok(
         fit_relative(&relative, &sigmas, centroid, &times_ns, options)?.map(|(frames, fit)| {
@@ -545,8 +548,7 @@ pub(crate) fn relative_sigmas(
     child: usize,
 ) -> Vec<Option<PoseSigma>> {
     let of = |link: &crate::LinkTracking| -> Vec<Option<PoseSigma>> {
-        let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
-        let median = crate::fit::median(&mut rms);
+        let median = link.median_rms_px();
         (0..tracking.frames.len())
             .map(|f| {
                 let sigma = link.sigma_per_px.get(f).copied().flatten()?;
@@ -723,8 +725,6 @@ pub fn annotate_take(
                 .map(|c| name_of(c.parent))
                 .or_else(|| Some(name_of(base)))
         };
-        let mut rms: Vec<f64> = link.rms_px.iter().flatten().copied().collect();
-        rms.sort_by(f64::total_cmp);
         let seen_fraction = link.frames_seen as f64 / n as f64;
         if seen_fraction < options.min_seen_fraction {
             warnings.push(format!(
@@ -767,7 +767,11 @@ pub fn annotate_take(
                 .iter()
                 .map(|(c, k)| (c.clone(), *k as f64 / n as f64))
                 .collect(),
-            reprojection_rms_px: rms.get(rms.len() / 2).copied(),
+            reprojection_rms_px: link
+                .rms_px
+                .iter()
+                .any(Option::is_some)
+                .then(|| link.median_rms_px()),
         });
     }
     let mut joints = Vec::new();

@@ -201,6 +201,14 @@ impl std::fmt::Debug for TakeViews {
     }
 }
 
+impl LinkTracking {
+    /// The median over its frame sets of [`LinkTracking::rms_px`], pixels (0 where unseen).
+    pub(crate) fn median_rms_px(&self) -> f64 {
+        let mut rms: Vec<f64> = self.rms_px.iter().flatten().copied().collect();
+        crate::fit::median(&mut rms)
+    }
+}
+
 #[cfg(test)]
 impl LinkTracking {
     /// A link tracked as one constellation of one marker (`marker` at `link_from_marker`),
