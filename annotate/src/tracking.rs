@@ -3372,7 +3372,6 @@ mod tests {
     }
 }
 
-/// Detected corners against the renderer's truth on virtual-lab frames.
 /// Trackings made from synthetic marker views, for tests of what is done with them.
 #[cfg(test)]
 pub(crate) mod synthetic {
@@ -3636,6 +3635,7 @@ pub(crate) mod synthetic {
     }
 }
 
+/// Detected corners against the renderer's truth on virtual-lab frames.
 #[cfg(test)]
 mod corner_accuracy {
     use super::*;
