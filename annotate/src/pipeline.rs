@@ -104,18 +104,24 @@ pub(crate) fn relative_poses(
     parent: usize,
     child: &[Option<Transform<Camera, Link>>],
 ) -> Vec<Option<Isometry3<f64>>> {
+    parent_poses(tracking, parent)
+        .iter()
+        .zip(child)
+        .map(|(a, b)| Some(a.as_ref()?.inverse() * b.as_ref()?.isometry()))
+        .collect()
+}
+
+/// `reference_from_parent` per frame set, as [`relative_poses`] takes it. The base stands
+/// still in front of still cameras: one pose, averaged over every frame it was seen in,
+/// instead of each frame's noisy one; it holds in the frames where the base's markers are
+/// hidden (by the hand, or by a door opened in front of them) too. A movable parent's own
+/// pose per frame set.
+fn parent_poses(tracking: &Tracking, parent: usize) -> Vec<Option<Isometry3<f64>>> {
     let p = &tracking.links[parent];
-    // The base stands still in front of still cameras: one pose, averaged over every frame it
-    // was seen in, instead of each frame's noisy one; it holds in the frames where the base's
-    // markers are hidden (by the hand, or by a door opened in front of them) too.
     let still = (parent == 0).then(|| static_pose(&p.poses)).flatten();
     p.poses
         .iter()
-        .zip(child)
-        .map(|(a, b)| {
-            let a = still.as_ref().or(a.as_ref())?;
-            Some(a.isometry().inverse() * b.as_ref()?.isometry())
-        })
+        .map(|a| still.as_ref().or(a.as_ref()).map(|a| *a.isometry()))
         .collect()
 }
 
@@ -236,19 +242,11 @@ fn predicted_poses(
             }
         }
     }
-    let parent = &tracking.links[c.parent];
-    let still = (c.parent == 0)
-        .then(|| static_pose(&parent.poses))
-        .flatten();
-    let mut predicted = vec![None; tracking.frames.len()];
-    for (f, q) in states.iter().enumerate() {
-        let Some(j) = q.and_then(|q| motion(fit, q)) else {
-            continue;
-        };
-        if let Some(p) = still.as_ref().or(parent.poses[f].as_ref()) {
-            predicted[f] = Some(p.isometry() * j * x);
-        }
-    }
+    let predicted = parent_poses(tracking, c.parent)
+        .iter()
+        .zip(&states)
+        .map(|(p, q)| Some(p.as_ref()? * motion(fit, (*q)?)? * x))
+        .collect();
     Ok(Some(predicted))
 }
 
