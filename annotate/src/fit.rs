@@ -10,12 +10,13 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::lm::{self, Noise};
-use crate::model::{JointKind, Model, Sample, wrap_angle};
+use crate::model::{JointKind, Model, Sample, Whitening, wrap_angle};
 use crate::onset::{self, OnsetOptions, Operation};
 use crate::{AnnotateError, PoseTrack};
 
 /// Settings of [`fit_joint`]. The defaults suit hand-operated furniture tracked at 10–60 Hz.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FitOptions {
     /// Hypotheses drawn per candidate model in the sample consensus.
     pub consensus_iterations: usize,
@@ -47,6 +48,16 @@ pub struct FitOptions {
     /// the anchor (full-pose tracks only, e.g. the centroid of the link's markers). `None`:
     /// the child origin, or the tracked point of a position-only track.
     pub reference_point_in_child_m: Option<Point3<f64>>,
+    /// Whether each sample's errors are weighted by the shape of its pose covariance, where
+    /// the track carries one ([`crate::PoseSigma::covariance`]): a pose pinned weakly along
+    /// one direction (a marker seen by one camera, along its ray) counts less along it and
+    /// more across it. Only the shape: every sample keeps the same overall weight.
+    pub anisotropic_weights: bool,
+    /// Least variance of a sample's error along any direction, as a share of its largest
+    /// ([`FitOptions::anisotropic_weights`]): the pose covariance counts the corners' noise
+    /// only, and errors that do not come from it (a marker's placement on its link, the
+    /// calibration) add to every direction.
+    pub anisotropy_floor: f64,
     /// How operations (motion onsets) are found.
     pub onset: OnsetOptions,
     /// Seed of the sample consensus (results are deterministic for a seed).
@@ -66,6 +77,8 @@ impl Default for FitOptions {
             min_sigma_rotation_rad: 1e-5,
             max_outlier_fraction: 0.5,
             reference_point_in_child_m: None,
+            anisotropic_weights: true,
+            anisotropy_floor: 0.01,
             onset: OnsetOptions::default(),
             seed: 0x706f_6b65,
         }
@@ -203,10 +216,20 @@ pub fn fit_joint(track: &PoseTrack, options: &FitOptions) -> Result<JointFit, An
     check_options(track, options)?;
     let with_rot = track.has_orientation();
     let mut samples: Vec<Sample> = (0..track.len())
-        .map(|i| Sample {
-            pos: track.positions_m()[i].coords,
-            rot: track.rotations().map(|r| r[i]),
-            moving: false,
+        .map(|i| {
+            let rot = track.rotations().map(|r| r[i]);
+            let whiten = match (rot, track.pose_sigmas()) {
+                (Some(rot), Some(sigmas)) if options.anisotropic_weights => sigmas[i]
+                    .covariance
+                    .and_then(|c| Whitening::of(&c, &rot, options.anisotropy_floor)),
+                _ => None,
+            };
+            Sample {
+                pos: track.positions_m()[i].coords,
+                rot,
+                moving: false,
+                whiten,
+            }
         })
         .collect();
     let reference_in_child = options
@@ -332,6 +355,7 @@ fn check_options(track: &PoseTrack, o: &FitOptions) -> Result<(), AnnotateError>
         ("min_sigma_position_m", o.min_sigma_position_m),
         ("min_sigma_rotation_rad", o.min_sigma_rotation_rad),
         ("onset.sigmas", o.onset.sigmas),
+        ("anisotropy_floor", o.anisotropy_floor),
     ];
     for (name, v) in positive {
         if !(v.is_finite() && v > 0.0) {
@@ -344,6 +368,12 @@ fn check_options(track: &PoseTrack, o: &FitOptions) -> Result<(), AnnotateError>
         return Err(AnnotateError::InvalidOptions(format!(
             "max_outlier_fraction must be in [0, 1), got {}",
             o.max_outlier_fraction
+        )));
+    }
+    if o.anisotropy_floor > 1.0 {
+        return Err(AnnotateError::InvalidOptions(format!(
+            "anisotropy_floor must be at most 1, got {}",
+            o.anisotropy_floor
         )));
     }
     if o.consensus_iterations == 0 {
@@ -553,7 +583,9 @@ fn rms(f: &Fitted, samples: &[Sample], rotation: bool) -> f64 {
         .zip(&f.inliers)
         .filter(|(_, i)| **i)
     {
-        let (ep, er) = f.model.errors(s, q);
+        // In metres and radians, not as the fit weighs them.
+        let raw = Sample { whiten: None, ..*s };
+        let (ep, er) = f.model.errors(&raw, q);
         sum += if rotation { er } else { ep };
         count += 1;
     }

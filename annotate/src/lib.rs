@@ -26,7 +26,14 @@
 //!    whose outlier ratio is re-estimated by EM.
 //! 2. **EM with Levenberg–Marquardt**: inlier posteriors, then noise scales and outlier
 //!    ratio, then the model and every inlier's state refined jointly (states eliminated by the
-//!    Schur complement). Noise scales never drop below the robust median-based scale.
+//!    Schur complement). Noise scales never drop below the robust median-based scale. Where
+//!    the track carries pose covariances ([`PoseSigma::covariance`], from the tracking's
+//!    corners), each sample's position and rotation errors are weighted by their shape
+//!    ([`FitOptions::anisotropic_weights`]): a marker seen by one camera pins its pose along
+//!    that camera's ray tens of times worse than across it, and weighted alike in every
+//!    direction those ray errors tilt the axis. Only the shape counts (determinant one,
+//!    every variance held at [`FitOptions::anisotropy_floor`] of the largest at least), so
+//!    each sample keeps its overall weight.
 //! 3. **Choice** by BIC, `−2 ln L + k ln n`, with the per-sample state marginalised (so it is
 //!    not counted in `k`): over the observed range where the link moves, and around its
 //!    neighbours' state where the track is still (a rest holds one state; drawing it afresh
@@ -44,7 +51,11 @@
 //!    marker sees it, its position scattered along that camera's ray).
 //! 4. **Uncertainty** from the refined fit's covariance, `s²·(JᵀJ)⁻¹` with the states
 //!    eliminated, scaled by the reduced chi-square `s²` and inflated by `(1+ρ)/(1−ρ)` for the
-//!    lag-1 autocorrelation `ρ` of the residuals (filtered or drifting tracks).
+//!    lag-1 autocorrelation `ρ` of the residuals (filtered or drifting tracks), or a
+//!    delete-a-block jackknife where that is larger. In a take ([`annotate_take`]) the 1σ is
+//!    also no smaller than the spread of the joint refitted with each of the link's markers
+//!    left out in turn ([`AnnotateOptions::marker_jackknife`]): a marker's placement on its
+//!    link is one error for the whole take.
 //! 5. **States, sign, operations**: see the conventions.
 //!
 //! # Conventions
@@ -53,6 +64,9 @@
 //!   orientation in the parent's
 //!   frame; a position-only track holds a point fixed on the child, in the parent frame. Every
 //!   output (axis, anchor) is in the parent frame.
+//! - **Pose covariances** ([`PoseSigma::covariance`]) are of the right perturbation
+//!   `pose · exp([ω, v])`: rotation vector first, then the origin's translation, both in the
+//!   link's own frame.
 //! - **Units**: metres, radians and nanoseconds in values; uncertainties and residuals are
 //!   reported in millimetres and degrees, and their names say so (`_mm`, `_deg`).
 //! - **Axis sign**: chosen so that the first operation moves the state positive. Prismatic:

@@ -1,7 +1,7 @@
 //! The three joint models as one parametrised pose-at-state function, with minimal local
 //! parametrisations for least squares (no gauge freedom left, so the normal matrix is regular).
 
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix6, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// The kind of a joint.
@@ -44,6 +44,66 @@ pub(crate) struct Sample {
     pub rot: Option<UnitQuaternion<f64>>,
     /// The link moves at this sample (from the track alone, the same for every model).
     pub moving: bool,
+    /// How this sample's errors are weighted by direction; `None`: alike in every direction.
+    pub whiten: Option<Whitening>,
+}
+
+/// A sample's errors mapped to ones alike in every direction: position and rotation errors
+/// (parent frame) each times the inverse square root of their covariance's shape, that shape
+/// scaled to a determinant of one so the sample's weight overall (and the likelihood's
+/// normalisation) stays as it is.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Whitening {
+    pub pos: Matrix3<f64>,
+    pub rot: Matrix3<f64>,
+}
+
+impl Whitening {
+    /// From a pose's covariance `[ω, v]` of the right perturbation in the child frame
+    /// ([`crate::PoseSigma::covariance`]) and its rotation `parent_from_child`: the origin's
+    /// position error in the parent frame is `R·v`, the rotation error `R·ω`. Each shape's
+    /// eigenvalues are held at `floor` times its largest at least. `None` where a block is not
+    /// positive definite.
+    pub fn of(
+        covariance: &Matrix6<f64>,
+        parent_from_child: &UnitQuaternion<f64>,
+        floor: f64,
+    ) -> Option<Self> {
+        let r = parent_from_child.to_rotation_matrix().into_inner();
+        let block = |k: usize| -> Option<Matrix3<f64>> {
+            let c: Matrix3<f64> = r * covariance.fixed_view::<3, 3>(k, k) * r.transpose();
+            let c = 0.5 * (c + c.transpose());
+            let eigen = c.symmetric_eigen();
+            let largest = eigen.eigenvalues.max();
+            if !(largest.is_finite() && largest > 0.0) {
+                return None;
+            }
+            let held = eigen.eigenvalues.map(|l| l.max(floor * largest));
+            let scale = held.iter().product::<f64>().cbrt();
+            let inv_sqrt = held.map(|l| (scale / l).sqrt());
+            Some(
+                eigen.eigenvectors
+                    * Matrix3::from_diagonal(&inv_sqrt)
+                    * eigen.eigenvectors.transpose(),
+            )
+        };
+        Some(Self {
+            rot: block(0)?,
+            pos: block(3)?,
+        })
+    }
+}
+
+impl Sample {
+    /// A position error as weighted ([`Sample::whiten`]).
+    pub fn whitened_pos(&self, e: Vector3<f64>) -> Vector3<f64> {
+        self.whiten.map_or(e, |w| w.pos * e)
+    }
+
+    /// A rotation error (rotation vector) as weighted ([`Sample::whiten`]).
+    pub fn whitened_rot(&self, e: Vector3<f64>) -> Vector3<f64> {
+        self.whiten.map_or(e, |w| w.rot * e)
+    }
 }
 
 /// A joint model: the child pose as a function of the state `q`.
@@ -240,11 +300,11 @@ impl Model {
         out: &mut [f64; 6],
     ) -> usize {
         let (p, r) = self.predict(q);
-        let dp = (s.pos - p) / sigma_p;
+        let dp = s.whitened_pos(s.pos - p) / sigma_p;
         out[..3].copy_from_slice(dp.as_slice());
         match (self.with_rot, s.rot) {
             (true, Some(obs)) => {
-                let dr = (obs * r.inverse()).scaled_axis() / sigma_r;
+                let dr = s.whitened_rot((obs * r.inverse()).scaled_axis()) / sigma_r;
                 out[3..].copy_from_slice(dr.as_slice());
                 6
             }
@@ -252,12 +312,16 @@ impl Model {
         }
     }
 
-    /// Squared position error (m²) and squared rotation error (rad²) at state `q`.
+    /// Squared position error (m²) and squared rotation error (rad²) at state `q`, as the fit
+    /// weighs them ([`Sample::whiten`]).
     pub fn errors(&self, s: &Sample, q: f64) -> (f64, f64) {
         let (p, r) = self.predict(q);
-        let ep = (s.pos - p).norm_squared();
+        let ep = s.whitened_pos(s.pos - p).norm_squared();
         let er = match (self.with_rot, s.rot) {
-            (true, Some(obs)) => (obs * r.inverse()).angle().powi(2),
+            (true, Some(obs)) => match s.whiten {
+                Some(w) => (w.rot * (obs * r.inverse()).scaled_axis()).norm_squared(),
+                None => (obs * r.inverse()).angle().powi(2),
+            },
             _ => 0.0,
         };
         (ep, er)
@@ -285,6 +349,38 @@ pub(crate) fn n_params(kind: JointKind, with_rot: bool) -> usize {
 mod tests {
     use super::*;
 
+    /// A position pinned 30 times worse along one direction than across it: the whitening
+    /// keeps the product of its weights (determinant one), shrinks an error along that
+    /// direction against one across it by the ratio the floor allows, and turns with the pose.
+    #[test]
+    fn whitening_weighs_errors_by_the_shape_of_their_covariance() {
+        let weak = Vector3::new(1.0, 2.0, 2.0) / 3.0;
+        let across = Vector3::new(2.0, -1.0, 0.0).normalize();
+        let mut covariance = Matrix6::identity() * 1e-6;
+        let position = Matrix3::identity() * 1e-8 + weak * weak.transpose() * (9e-6 - 1e-8);
+        covariance.fixed_view_mut::<3, 3>(3, 3).copy_from(&position);
+        let turn = UnitQuaternion::from_scaled_axis(Vector3::new(0.3, -0.2, 0.5));
+        for floor in [1e-4, 0.01] {
+            let w = Whitening::of(&covariance, &turn, floor).unwrap();
+            assert!(
+                (w.pos.determinant() - 1.0).abs() < 1e-9,
+                "{}",
+                w.pos.determinant()
+            );
+            assert!((w.rot - Matrix3::identity()).norm() < 1e-9);
+            let ratio = (w.pos * (turn * weak)).norm() / (w.pos * (turn * across)).norm();
+            // Every variance is held at `floor` of the largest at least, so the weights
+            // differ by 1/√floor at most.
+            let expected = (1e-8 / 9e-6_f64).max(floor).sqrt();
+            assert!(
+                (ratio - expected).abs() < 1e-6 * expected.max(1.0),
+                "{ratio} {expected}"
+            );
+        }
+        // Not positive definite: no weights.
+        assert!(Whitening::of(&Matrix6::zeros(), &turn, 0.01).is_none());
+    }
+
     #[test]
     fn revolute_projection_inverts_prediction() {
         let m = Model::new(
@@ -302,6 +398,7 @@ mod tests {
                 pos,
                 rot: Some(rot),
                 moving: false,
+                whiten: None,
             };
             assert!((m.project(&s, 1e-3, 1e-2) - q).abs() < 1e-9, "{q}");
             let mut r = [0.0; 6];

@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 /// How operations are found in a joint's state signal.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct OnsetOptions {
     /// A sample has moved when its state is more than this many state σ from the rest state.
     pub sigmas: f64,

@@ -51,6 +51,13 @@ pub struct AnnotateOptions {
     /// joint and the link tracked and fitted again (see [`refit_through_joints`]); 0 keeps
     /// the tracking's constellations.
     pub joint_constellation_rounds: usize,
+    /// Warn when a joint's axis 1σ is over this many degrees.
+    pub max_axis_sigma_deg: f64,
+    /// Warn when a revolute joint's anchor 1σ is over this many millimetres.
+    pub max_anchor_sigma_mm: f64,
+    /// Whether each joint's 1σ is made no smaller than the spread of its refits with one of
+    /// the link's markers left out in turn (see [`marker_jackknife`]).
+    pub marker_jackknife: bool,
 }
 
 impl Default for AnnotateOptions {
@@ -65,6 +72,9 @@ impl Default for AnnotateOptions {
             max_stitch_disagreement: 2.0,
             reparent_residual_ratio: 0.5,
             joint_constellation_rounds: 2,
+            marker_jackknife: true,
+            max_axis_sigma_deg: 1.0,
+            max_anchor_sigma_mm: 10.0,
         }
     }
 }
@@ -321,6 +331,96 @@ fn refit_through_joints(
     Ok(())
 }
 
+/// The QA warning for a joint whose axis 1σ is over [`AnnotateOptions::max_axis_sigma_deg`]
+/// or, revolute, whose anchor 1σ is over [`AnnotateOptions::max_anchor_sigma_mm`]; `None`
+/// for one pinned well enough.
+fn sigma_warning(
+    name: &str,
+    kind: JointKind,
+    axis_sigma_deg: f64,
+    anchor_sigma_mm: f64,
+    options: &AnnotateOptions,
+) -> Option<String> {
+    let over = |sigma: f64, most: f64| sigma.is_nan() || sigma > most;
+    let loose_axis = over(axis_sigma_deg, options.max_axis_sigma_deg);
+    let loose_anchor =
+        kind == JointKind::Revolute && over(anchor_sigma_mm, options.max_anchor_sigma_mm);
+    (loose_axis || loose_anchor).then(|| {
+        let anchor = if kind == JointKind::Revolute {
+            format!(", its anchor to {anchor_sigma_mm:.1} mm")
+        } else {
+            String::new()
+        };
+        format!(
+            "joint {name}: its views pin its axis only to {axis_sigma_deg:.2}° (1σ){anchor}; \
+             more markers that the cameras see over the whole motion would pin it better"
+        )
+    })
+}
+
+/// Delete-one jackknife of `c`'s joint over `child`'s markers: the link tracked without each
+/// of its placed markers in turn ([`crate::tracking::track_link_without`]) and its joint fitted
+/// again on the same parent; the spread of those refits about `c`, `sqrt((k − 1)/k · Σ d²)`
+/// over the `k` that fit a joint of `c`'s type, is the 1σ of the axis (degrees: the angle
+/// between the axes) and of the anchor (millimetres: the refit's anchor from `c`'s axis line).
+/// `None` where fewer than two refits do. Each marker's placement in the link is measured
+/// once for the whole take, so its error moves the link's track by one fixed offset wherever
+/// that marker is the one seen (a door's front marker while the door is shut): the fit's own
+/// residuals, in time or along the state, cannot tell that offset from the motion, while a
+/// refit without the marker shows what it moved (storage_furniture-0020's left door: the
+/// anchor 1.46 mm off for a 1σ of 0.64 mm from the fit alone, 1.69 mm from its markers left
+/// out in turn). The link's track is left as it was.
+fn marker_jackknife(
+    tracking: &mut Tracking,
+    child: usize,
+    c: &Candidate,
+    options: &FitOptions,
+) -> Result<Option<(f64, f64)>, AnnotateError> {
+    let Some(axis) = c.fit.axis.as_ref() else {
+        return Ok(None);
+    };
+    let markers: Vec<u32> = tracking.links[child]
+        .link_from_marker
+        .keys()
+        .copied()
+        .collect();
+    let (mut k, mut sum_axis, mut sum_anchor) = (0usize, 0.0, 0.0);
+    for id in markers {
+        let Some(without) = crate::tracking::track_link_without(tracking, child, id) else {
+            continue;
+        };
+        let kept = std::mem::replace(&mut tracking.links[child], without);
+        let refit = fit_on(tracking, c.parent, child, options);
+        tracking.links[child] = kept;
+        let Some(refit) = refit? else { continue };
+        let Some(refit_axis) = refit
+            .fit
+            .axis
+            .as_ref()
+            .filter(|_| refit.fit.kind == c.fit.kind)
+        else {
+            continue;
+        };
+        let angle = pokenet_geom::safe_acos(refit_axis.direction.dot(&axis.direction).abs());
+        let off_line =
+            crate::fit::point_line_distance(&refit_axis.anchor_m, &axis.anchor_m, &axis.direction);
+        if angle.is_finite() && off_line.is_finite() {
+            k += 1;
+            sum_axis += angle * angle;
+            sum_anchor += off_line * off_line;
+        }
+    }
+    if k < 2 {
+        return Ok(None);
+    }
+    #[allow(clippy::cast_precision_loss)]
+    let scale = (k as f64 - 1.0) / k as f64;
+    Ok(Some((
+        (scale * sum_axis).sqrt().to_degrees(),
+        (scale * sum_anchor).sqrt() * 1e3,
+    )))
+}
+
 /// Largest ratio of a link's median reprojection RMS tracked again through its joint to the
 /// tracking's own for the new track to be kept ([`refit_through_joints`]): a marker placed
 /// better leaves the views it shares with the others fitting about as well or better
@@ -520,7 +620,7 @@ fn fit_on_frames(
             }
         }
     }
-    let sigmas = relative_sigmas(tracking, parent, child);
+    let sigmas = relative_sigmas(tracking, parent, child, &relative);
     Ok(
         fit_relative(&relative, &sigmas, centroid, &times_ns, options)?.map(|(frames, fit)| {
             Candidate {
@@ -538,12 +638,14 @@ pub(crate) const MIN_FIT_FRAMES: usize = 10;
 /// The 1σ of each frame set's `parent_from_child`: each pose's [`PoseSigma`] per pixel times
 /// its corner noise, the larger of the frame's reprojection RMS and the link's median (a pose
 /// fitted to a few corners can reproduce them better than they were measured), the parent's
-/// and the child's combined. The still base's averaged pose adds nothing. `None` where a pose
-/// or its sigma is missing.
+/// and the child's combined (their covariances through `relative`, the frame sets'
+/// `parent_from_child`). The still base's averaged pose adds nothing. `None` where a pose or
+/// its sigma is missing.
 pub(crate) fn relative_sigmas(
     tracking: &Tracking,
     parent: usize,
     child: usize,
+    relative: &[Option<Isometry3<f64>>],
 ) -> Vec<Option<PoseSigma>> {
     let of = |link: &crate::LinkTracking| -> Vec<Option<PoseSigma>> {
         let median = link.median_rms_px();
@@ -562,8 +664,27 @@ pub(crate) fn relative_sigmas(
     of(&tracking.links[parent])
         .into_iter()
         .zip(child_sigmas)
-        .map(|(p, c)| Some(p?.combined(c?)))
+        .zip(relative)
+        .map(|((p, c), relative)| {
+            let mut sigma = p?.combined(c?);
+            sigma.covariance = relative_covariance(&p?, &c?, relative.as_ref()?);
+            Some(sigma)
+        })
         .collect()
+}
+
+/// The covariance of `parent_from_child = P⁻¹·C` (right perturbation `[ω, v]` in the child
+/// frame) from the parent's and the child's own ([`PoseSigma::covariance`]): `C`'s error
+/// enters as it is, `P`'s through the adjoint of `child_from_parent`
+/// (`P·exp(δ)` gives `P⁻¹·C·exp(−Ad(child_from_parent)·δ)`). `None` where either is missing.
+fn relative_covariance(
+    parent: &PoseSigma,
+    child: &PoseSigma,
+    parent_from_child: &Isometry3<f64>,
+) -> Option<nalgebra::Matrix6<f64>> {
+    let (cp, cc) = (parent.covariance?, child.covariance?);
+    let adjoint = crate::tracking::adjoint(&parent_from_child.inverse());
+    Some(cc + adjoint * cp * adjoint.transpose())
 }
 
 /// The joint fit to a relative track (`parent_from_child` per frame set; `None` with fewer than
@@ -711,6 +832,21 @@ pub fn annotate_take(
         options.joint_constellation_rounds,
         &options.fit,
     )?;
+    if options.marker_jackknife {
+        for (k, &child) in movable.iter().enumerate() {
+            let Some(c) = &chosen[k] else { continue };
+            if tracking.links[child].stitched_sigma.is_some() {
+                continue;
+            }
+            if let Some((axis_deg, anchor_mm)) =
+                marker_jackknife(&mut tracking, child, c, &options.fit)?
+                && let Some(axis) = chosen[k].as_mut().and_then(|c| c.fit.axis.as_mut())
+            {
+                axis.axis_sigma_deg = axis.axis_sigma_deg.max(axis_deg);
+                axis.anchor_sigma_mm = axis.anchor_sigma_mm.max(anchor_mm);
+            }
+        }
+    }
     // Labels.
     let name_of = |i: usize| tracking.links[i].name.clone();
     let mut links = Vec::new();
@@ -843,6 +979,15 @@ pub fn annotate_take(
                 fit.outlier_fraction * 100.0
             ));
         }
+        let axis_sigma_deg = stitched.map_or(axis.axis_sigma_deg, |s| {
+            axis.axis_sigma_deg.max(s.axis_sigma_deg)
+        });
+        let anchor_sigma_mm = stitched.map_or(axis.anchor_sigma_mm, |s| {
+            axis.anchor_sigma_mm.max(s.anchor_sigma_mm)
+        });
+        if let Some(w) = sigma_warning(&name, fit.kind, axis_sigma_deg, anchor_sigma_mm, options) {
+            warnings.push(w);
+        }
         joints.push(JointLabel {
             name,
             parent: name_of(c.parent),
@@ -850,12 +995,8 @@ pub fn annotate_take(
             kind: fit.kind,
             axis: [direction.x, direction.y, direction.z],
             anchor_m: [anchor.x, anchor.y, anchor.z],
-            axis_sigma_deg: stitched.map_or(axis.axis_sigma_deg, |s| {
-                axis.axis_sigma_deg.max(s.axis_sigma_deg)
-            }),
-            anchor_sigma_mm: stitched.map_or(axis.anchor_sigma_mm, |s| {
-                axis.anchor_sigma_mm.max(s.anchor_sigma_mm)
-            }),
+            axis_sigma_deg,
+            anchor_sigma_mm,
             state_unit: if fit.kind == JointKind::Revolute {
                 "rad".into()
             } else {
@@ -1262,10 +1403,13 @@ mod tests {
         let mut chosen = vec![Some(fit)];
         super::refit_through_joints(&mut tracking, &[1], &mut chosen, 2, &options).unwrap();
         let after = errors(chosen[0].as_ref().unwrap(), &tracking);
-        // Measured: 0.19° / 27.9 mm / 4.76 mm before, 0.13° / 0.78 mm / 0.34 mm after.
+        // Measured: 0.10° / 64.9 mm / 16.0 mm before, 0.04° / 0.49 mm / 0.65 mm after. The
+        // residual RMS is unweighted: the errors along the camera's rays, which the poses'
+        // weights allow for, keep it above the 0.34 mm of a fit that weighs every direction
+        // alike.
         assert!(before.1 > 3.0 && before.2 > 1.0, "{before:?}");
         assert!(
-            after.0 < 0.3 && after.1 < 2.0 && after.2 < 0.5,
+            after.0 < 0.3 && after.1 < 2.0 && after.2 < 1.0,
             "{after:?} against {before:?}"
         );
         // Without rounds the tracking is left alone.
@@ -1283,5 +1427,57 @@ mod tests {
         let fit = super::fit_on(&untouched, 0, 1, &options).unwrap().unwrap();
         super::refit_through_joints(&mut untouched, &[1], &mut [Some(fit)], 2, &options).unwrap();
         assert_eq!(untouched.links[1].poses, poses);
+    }
+
+    #[test]
+    fn a_joint_its_views_pin_loosely_is_flagged() {
+        let options = super::AnnotateOptions::default();
+        let warn = |kind, axis, anchor| super::sigma_warning("j", kind, axis, anchor, &options);
+        assert_eq!(warn(JointKind::Revolute, 0.3, 4.0), None);
+        let w = warn(JointKind::Revolute, 2.27, 4.0).unwrap();
+        assert!(w.contains("2.27°") && w.contains("4.0 mm"), "{w}");
+        assert!(warn(JointKind::Revolute, 0.3, 24.0).is_some());
+        assert!(warn(JointKind::Revolute, f64::NAN, 4.0).is_some());
+        // A prismatic joint's anchor is only where its path runs.
+        assert_eq!(warn(JointKind::Prismatic, 0.3, 24.0), None);
+        let w = warn(JointKind::Prismatic, 54.0, 1.2).unwrap();
+        assert!(!w.contains("mm"), "{w}");
+    }
+
+    /// The same door with its markers left as the tracking placed them, fitted with every
+    /// pose weighted alike in every direction: the fit's own 1σ (its residuals in time and
+    /// along the state) falls short of the misplaced marker's offset, and the refits without
+    /// each marker in turn show it, so the 1σ reported is about the anchor's error.
+    #[test]
+    fn a_misplaced_marker_widens_the_anchor_sigma_to_the_anchors_error() {
+        let (mut tracking, _, hinge, _) =
+            crate::tracking::synthetic::door_with_a_misplaced_marker(0.02);
+        let options = crate::FitOptions {
+            anisotropic_weights: false,
+            ..crate::FitOptions::default()
+        };
+        let fit = super::fit_on(&tracking, 0, 1, &options).unwrap().unwrap();
+        let camera_from_base = static_pose(&tracking.links[0].poses).unwrap();
+        let a = fit.fit.axis.as_ref().unwrap();
+        let direction = camera_from_base.transform_vector(&a.direction.into_inner());
+        let anchor = camera_from_base.transform_point(&a.anchor_m);
+        let off_mm = crate::fit::point_line_distance(&anchor, &hinge, &direction) * 1e3;
+        let poses = tracking.links[1].poses.clone();
+        let (axis_deg, anchor_mm) = super::marker_jackknife(&mut tracking, 1, &fit, &options)
+            .unwrap()
+            .unwrap();
+        // Measured: 28.0 mm off, the fit's 1σ 17.8 mm, the markers' jackknife 27.9 mm.
+        assert!(
+            a.anchor_sigma_mm < 0.8 * off_mm && anchor_mm > a.anchor_sigma_mm,
+            "{off_mm:.2} mm off, the fit's 1σ {:.2} mm, jackknife {anchor_mm:.2} mm",
+            a.anchor_sigma_mm
+        );
+        assert!(
+            anchor_mm > 0.8 * off_mm && anchor_mm < 3.0 * off_mm,
+            "{off_mm:.2} mm off, jackknife 1σ {anchor_mm:.2} mm"
+        );
+        assert!(axis_deg.is_finite() && axis_deg > 0.0, "{axis_deg}");
+        // The link's track is left as it was.
+        assert_eq!(tracking.links[1].poses, poses);
     }
 }

@@ -174,9 +174,15 @@ fn merge(
                 p.isometry() * group_from_link,
             ));
             link.rms_px[f] = group.rms_px[f];
-            // The group origin's: the link pose is the group's moved by a fixed offset.
+            // The group origin's figures: the link pose is the group's moved by a fixed
+            // offset; its covariance moved into the link frame.
             if let Some(slot) = link.sigma_per_px.get_mut(f) {
-                *slot = group.sigma_per_px.get(f).copied().flatten();
+                *slot = group
+                    .sigma_per_px
+                    .get(f)
+                    .copied()
+                    .flatten()
+                    .map(|s| s.moved(&group_from_link));
             }
         }
     }

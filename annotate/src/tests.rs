@@ -791,10 +791,7 @@ fn a_first_view_measured_poorly_is_not_the_states_zero() {
             } else {
                 1.0 + 0.01 * (i % 7) as f64
             };
-            PoseSigma {
-                rotation_rad: 0.1_f64.to_radians() * worse,
-                translation_m: 0.0003 * worse,
-            }
+            PoseSigma::new(0.1_f64.to_radians() * worse, 0.0003 * worse)
         })
         .collect();
     let track = PoseTrack::from_poses(&poses).unwrap();
@@ -829,10 +826,7 @@ fn a_first_view_measured_poorly_is_not_the_states_zero() {
 fn pose_sigmas_that_do_not_fit_the_track_are_errors() {
     use crate::PoseSigma;
     let poses = vec![Transform::<ParentLink, ChildLink>::identity(); 3];
-    let good = PoseSigma {
-        rotation_rad: 0.001,
-        translation_m: 0.0001,
-    };
+    let good = PoseSigma::new(0.001, 0.0001);
     let track = PoseTrack::from_poses(&poses).unwrap();
     assert!(track.clone().with_pose_sigmas(vec![good; 2]).is_err());
     let mut bad = vec![good; 3];
@@ -887,10 +881,7 @@ fn poorly_measured_samples_do_not_start_an_operation() {
     let sigmas: Vec<PoseSigma> = (0..n)
         .map(|i| {
             let worse = if poor(i) { 25.0 } else { 1.0 };
-            PoseSigma {
-                rotation_rad: 0.1_f64.to_radians() * worse,
-                translation_m: 0.0002 * worse,
-            }
+            PoseSigma::new(0.1_f64.to_radians() * worse, 0.0002 * worse)
         })
         .collect();
     let times: Vec<i64> = (0..n as i64).map(|i| i * 66_666_667).collect();
@@ -960,4 +951,82 @@ fn a_door_left_open_where_one_slanted_marker_sees_it_is_revolute_not_a_slide_alo
     let found = fit.axis.unwrap().direction.into_inner();
     let axis_deg = pokenet_geom::safe_acos(found.dot(&axis).abs()).to_degrees();
     assert!(axis_deg < 5.0, "axis {axis_deg:.2}°");
+}
+
+/// A door seen by one camera at a time, as a marker seen alone is: each pose is off by 8 mm
+/// along that camera's ray and by 0.3 mm across it, and its pose covariance says so. Weighted
+/// alike in every direction, the ray errors tilt the axis; weighted by the covariance's shape,
+/// the fit follows the well-measured directions and its axis is several times closer.
+#[test]
+fn poses_pinned_weakly_along_their_rays_are_weighted_by_their_covariance() {
+    use crate::PoseSigma;
+    use nalgebra::{Matrix3, Matrix6};
+    let axis = Unit::new_normalize(Vector3::new(0.05, -1.0, 0.08));
+    let anchor = Vector3::new(0.2, 0.0, 1.6);
+    let p0 = anchor + Vector3::new(0.35, 0.0, -0.05);
+    let cameras = [Vector3::new(-0.4, -0.3, 0.0), Vector3::new(0.5, -0.2, 0.1)];
+    let (along_m, across_m, rotation_rad) = (0.008, 0.0003, 1.0_f64.to_radians());
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let n = 160;
+    let mut poses = Vec::with_capacity(n);
+    let mut sigmas = Vec::with_capacity(n);
+    for i in 0..n {
+        let f = if i < n / 2 {
+            smoothstep(i as f64 / (n / 2) as f64)
+        } else {
+            1.0 - smoothstep((i - n / 2) as f64 / (n / 2) as f64)
+        };
+        let q = (5.0 + 80.0 * f).to_radians();
+        let rot = UnitQuaternion::from_axis_angle(&axis, q);
+        let at = anchor + rot * (p0 - anchor);
+        // Cameras take turns in runs of 20 samples.
+        let ray = (at - cameras[(i / 20) % 2]).normalize();
+        let across = random_unit(&mut rng).cross(&ray).normalize();
+        let error = ray * (along_m * gauss(&mut rng)) + across * (across_m * gauss(&mut rng));
+        let dr = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * rotation_rad;
+        let parent_from_child = UnitQuaternion::from_scaled_axis(dr) * rot;
+        poses.push(Transform::<ParentLink, ChildLink>::from_parts(
+            at + error,
+            parent_from_child,
+        ));
+        // The covariance in the child frame, `[ω, v]`.
+        let r = parent_from_child.to_rotation_matrix().into_inner();
+        let position = ray * ray.transpose() * along_m.powi(2)
+            + (Matrix3::identity() - ray * ray.transpose()) * across_m.powi(2);
+        let mut covariance = Matrix6::zeros();
+        covariance
+            .fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(Matrix3::identity() * rotation_rad.powi(2)));
+        covariance
+            .fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(&(r.transpose() * position * r));
+        sigmas.push(PoseSigma {
+            rotation_rad: rotation_rad * 3f64.sqrt(),
+            translation_m: covariance.fixed_view::<3, 3>(3, 3).trace().sqrt(),
+            covariance: Some(covariance),
+        });
+    }
+    let track = PoseTrack::from_poses(&poses)
+        .unwrap()
+        .with_pose_sigmas(sigmas)
+        .unwrap();
+    let axis_deg = |fit: &JointFit| {
+        assert_eq!(fit.kind, JointKind::Revolute);
+        let a = fit.axis.as_ref().unwrap();
+        pokenet_geom::safe_acos(a.direction.dot(&axis).abs()).to_degrees()
+    };
+    let alike = fit_joint(
+        &track,
+        &FitOptions {
+            anisotropic_weights: false,
+            ..FitOptions::default()
+        },
+    )
+    .unwrap();
+    let weighted = fit_joint(&track, &FitOptions::default()).unwrap();
+    let (alike_deg, weighted_deg) = (axis_deg(&alike), axis_deg(&weighted));
+    assert!(
+        weighted_deg < 0.3 * alike_deg && weighted_deg < 0.3,
+        "alike {alike_deg:.3}°, weighted {weighted_deg:.3}°"
+    );
 }

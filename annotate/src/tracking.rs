@@ -334,6 +334,14 @@ pub struct PoseSigma {
     pub rotation_rad: f64,
     /// Translation of the link's origin: the root of its summed variances, metres.
     pub translation_m: f64,
+    /// The whole covariance behind the two figures, in their units squared: the right
+    /// perturbation `[ω, v]` in the link frame (rotation vector, then the origin's
+    /// translation), so its shape shows along which directions the pose is pinned weakly (a
+    /// marker seen by one camera: along the camera's ray). Kept in memory for the joint
+    /// fitter ([`crate::FitOptions::anisotropic_weights`]), not serialised; `None` where it
+    /// is not known (two poses' figures [`PoseSigma::combined`] without their relative pose).
+    #[serde(skip)]
+    pub covariance: Option<Matrix6<f64>>,
 }
 
 impl PoseSigma {
@@ -343,6 +351,29 @@ impl PoseSigma {
         Self {
             rotation_rad: self.rotation_rad.hypot(other.rotation_rad),
             translation_m: self.translation_m.hypot(other.translation_m),
+            covariance: None,
+        }
+    }
+
+    /// The same pose's covariance for the frame `old_from_new` moves the link frame to (the
+    /// pose `reference_from_old · old_from_new`): `Ad(new_from_old) · Σ · Ad(new_from_old)ᵀ`.
+    /// The two figures stay as they are.
+    #[must_use]
+    pub fn moved(self, old_from_new: &Isometry3<f64>) -> Self {
+        let adjoint = adjoint(&old_from_new.inverse());
+        Self {
+            covariance: self.covariance.map(|c| adjoint * c * adjoint.transpose()),
+            ..self
+        }
+    }
+
+    /// The two figures alone, with no covariance.
+    #[must_use]
+    pub fn new(rotation_rad: f64, translation_m: f64) -> Self {
+        Self {
+            rotation_rad,
+            translation_m,
+            covariance: None,
         }
     }
 
@@ -352,8 +383,22 @@ impl PoseSigma {
         Self {
             rotation_rad: self.rotation_rad * factor,
             translation_m: self.translation_m * factor,
+            covariance: self.covariance.map(|c| c * (factor * factor)),
         }
     }
+}
+
+/// The adjoint of `x = (R, t)` for right perturbations `[ω, v]`: `x · exp(δ) = exp(Ad(x)·δ) · x`,
+/// `Ad(x) = [[R, 0], [[t]×·R, R]]`.
+pub(crate) fn adjoint(x: &Isometry3<f64>) -> Matrix6<f64> {
+    let r = x.rotation.to_rotation_matrix().into_inner();
+    let mut adjoint = Matrix6::zeros();
+    adjoint.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    adjoint.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    adjoint
+        .fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&(x.translation.vector.cross_matrix() * r));
+    adjoint
 }
 
 /// What [`check_recording`] found.
@@ -1359,6 +1404,7 @@ fn pose_sigma_per_px(x: &Isometry3<f64>, terms: &[Term], active: &[bool]) -> Opt
     let sigma = PoseSigma {
         rotation_rad: part(0),
         translation_m: part(3),
+        covariance: Some(covariance),
     };
     (sigma.rotation_rad.is_finite() && sigma.translation_m.is_finite()).then_some(sigma)
 }
@@ -2865,20 +2911,17 @@ pub(crate) fn retrack_link(
     if constellation.len() < 2 || frames.len() != reference_from_link.len() {
         return false;
     }
+    let name = lt.name.clone();
     let input = LinkInput {
-        name: &lt.name,
+        name: &name,
         markers: markers.clone(),
         frames: frames.clone(),
         times_s: views.times_s.clone(),
         cameras: &views.cameras,
         max_px: views.max_px,
     };
+    let present = rig_from_link(&views, lt);
     let rig_from_reference = views.reference_from_rig.inverse();
-    let present: Vec<Option<Isometry3<f64>>> = lt
-        .poses
-        .iter()
-        .map(|p| p.map(|p| rig_from_reference * p.isometry()))
-        .collect();
     let predicted: Vec<Option<Isometry3<f64>>> = reference_from_link
         .iter()
         .map(|p| p.map(|p| rig_from_reference * p))
@@ -2894,9 +2937,36 @@ pub(crate) fn retrack_link(
         .iter()
         .map(|p| p.map(|p| p * anchor_from_link.inverse()))
         .collect();
-    let (fits, flips, rejected, _) =
-        pose_pass(&input, &constellation, &vel, &previous, input.max_px, true);
     let lt = &mut tracking.links[link];
+    track_poses_again(lt, &views, &input, &constellation, &vel, &previous);
+    lt.link_from_marker = constellation
+        .iter()
+        .map(|(id, x)| (*id, Transform::from_isometry(*x)))
+        .collect();
+    true
+}
+
+/// `lt`'s poses in the rig frame, as the pose passes take them.
+fn rig_from_link(views: &TakeViews, lt: &LinkTracking) -> Vec<Option<Isometry3<f64>>> {
+    let rig_from_reference = views.reference_from_rig.inverse();
+    lt.poses
+        .iter()
+        .map(|p| p.map(|p| rig_from_reference * p.isometry()))
+        .collect()
+}
+
+/// One pass of `input`'s link poses (as [`track_take`]'s) with `constellation`, written into
+/// `lt`: its poses (in the reference frame), reprojection RMS, pose sigmas and counts.
+fn track_poses_again(
+    lt: &mut LinkTracking,
+    views: &TakeViews,
+    input: &LinkInput<'_>,
+    constellation: &BTreeMap<u32, Isometry3<f64>>,
+    vel: &[Velocity],
+    previous: &[Option<Isometry3<f64>>],
+) {
+    let (fits, flips, rejected, _) =
+        pose_pass(input, constellation, vel, previous, input.max_px, true);
     lt.poses = fits
         .iter()
         .map(|f| {
@@ -2909,14 +2979,58 @@ pub(crate) fn retrack_link(
         .iter()
         .map(|f| f.as_ref().and_then(|f| f.sigma_per_px))
         .collect();
-    lt.link_from_marker = constellation
-        .iter()
-        .map(|(id, x)| (*id, Transform::from_isometry(*x)))
-        .collect();
     lt.frames_seen = lt.poses.iter().flatten().count();
     lt.flips_corrected = flips;
     lt.markers_rejected = rejected;
-    true
+}
+
+/// `link` tracked without marker `left_out`: one pass of link poses (as [`track_take`]'s)
+/// from the views of its other markers, placed as they are, so the poses stay in the link's
+/// frame and its constellation (`link_from_marker`, every marker) is kept as it is. `None`
+/// without the take's views ([`Tracking::views`]), where `left_out` is not one of its placed
+/// markers or none of the others is placed.
+pub(crate) fn track_link_without(
+    tracking: &Tracking,
+    link: usize,
+    left_out: u32,
+) -> Option<LinkTracking> {
+    let views = tracking.views.as_ref()?;
+    let (markers, frames) = views.links.get(link)?;
+    let lt = &tracking.links[link];
+    if !lt.link_from_marker.contains_key(&left_out) || lt.link_from_marker.len() < 2 {
+        return None;
+    }
+    let constellation: BTreeMap<u32, Isometry3<f64>> = lt
+        .link_from_marker
+        .iter()
+        .filter(|(id, _)| **id != left_out)
+        .map(|(id, x)| (*id, *x.isometry()))
+        .collect();
+    let input = LinkInput {
+        name: &lt.name,
+        markers: markers
+            .iter()
+            .copied()
+            .filter(|(id, _)| *id != left_out)
+            .collect(),
+        frames: frames
+            .iter()
+            .map(|obs| {
+                obs.iter()
+                    .filter(|o| o.marker != left_out)
+                    .cloned()
+                    .collect()
+            })
+            .collect(),
+        times_s: views.times_s.clone(),
+        cameras: &views.cameras,
+        max_px: views.max_px,
+    };
+    let present = rig_from_link(views, lt);
+    let vel = velocities(&present, &input.times_s);
+    let mut without = lt.clone();
+    track_poses_again(&mut without, views, &input, &constellation, &vel, &present);
+    Some(without)
 }
 
 /// Moves each camera's corner inset by what the views fused across cameras in `results` still
@@ -3153,6 +3267,30 @@ mod tests {
         let (angle, dist) = pose_distance(&fit.x, &truth);
         assert!(angle < 1e-8 && dist < 1e-8, "{angle} rad, {dist} m");
         assert!(fit.rms_px < 1e-6);
+    }
+
+    /// The adjoint that moves pose covariances between frames (stitched groups, a joint on a
+    /// movable link): a small motion on the right of a pose is the adjoint's on its left.
+    #[test]
+    fn the_adjoint_moves_a_right_perturbation_to_the_left() {
+        let x = Isometry3::from_parts(
+            Translation3::new(0.3, -0.2, 1.1),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.4, 0.1, -0.7)),
+        );
+        let delta = Vector6::new(1e-4, -2e-4, 3e-4, 2e-4, 1e-4, -3e-4);
+        let right = x * small_motion(&delta);
+        let left = small_motion(&(adjoint(&x) * delta)) * x;
+        let off = right.inverse() * left;
+        assert!(off.translation.vector.norm() < 1e-7 && off.rotation.angle() < 1e-7);
+        // A covariance moved into another frame and back is the same.
+        let sigma = PoseSigma {
+            covariance: Some(Matrix6::from_fn(
+                |i, j| if i == j { 1.0 + i as f64 } else { 0.1 },
+            )),
+            ..PoseSigma::new(1.0, 1.0)
+        };
+        let back = sigma.moved(&x).moved(&x.inverse());
+        assert!((back.covariance.unwrap() - sigma.covariance.unwrap()).norm() < 1e-9);
     }
 
     /// The pose sigma per pixel is what it claims: with 0.3 px of corner noise, refits scatter
