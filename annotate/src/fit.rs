@@ -1174,9 +1174,13 @@ fn jackknife_in_runs(fit: &Fitted, ctx: &Context<'_>, ordered: &[usize]) -> (f64
         return (0.0, 0.0);
     }
     let runs = run_bounds(ordered, ctx.samples, blocks);
-    let full_anchor = anchor_of(&fit.model, &fit.centroid, &ctx.reference_in_child);
+    let full_anchor = Point3::from(anchor_of(
+        &fit.model,
+        &fit.centroid,
+        &ctx.reference_in_child,
+    ));
     let axis = fit.model.axis;
-    let (mut sum_axis, mut sum_anchor) = (0.0, 0.0);
+    let mut spread = AxisSpread::default();
     for (lo, hi) in runs {
         let mut inliers = fit.inliers.clone();
         for &i in &ordered[lo..hi] {
@@ -1193,24 +1197,53 @@ fn jackknife_in_runs(fit: &Fitted, ctx: &Context<'_>, ordered: &[usize]) -> (f64
             &fit.centroid,
             6,
         );
-        let a = if model.axis.dot(&axis) < 0.0 {
-            -model.axis
-        } else {
-            model.axis
-        };
-        let angle = pokenet_geom::safe_acos(a.dot(&axis));
         let anchor = anchor_of(&model, &fit.centroid, &ctx.reference_in_child);
-        // Distance of the refit's anchor from the full fit's axis line.
-        let off_line =
-            point_line_distance(&Point3::from(anchor), &Point3::from(full_anchor), &axis);
+        spread.add(&axis, &full_anchor, &model.axis, &Point3::from(anchor));
+    }
+    spread.over(blocks)
+}
+
+/// The spread of a delete-one jackknife's refitted axis lines about the full fit's: per
+/// refit, the angle between the axes (sign ignored, radians) and the distance of its anchor
+/// from the full fit's axis line (metres); each figure `sqrt((n − 1)/n · Σ d²)` over `n`
+/// deletions.
+#[derive(Debug, Default)]
+pub(crate) struct AxisSpread {
+    sum_axis: f64,
+    sum_anchor: f64,
+    refits: usize,
+}
+
+impl AxisSpread {
+    /// Adds one refit's deviation from the full fit's line (`axis` through `anchor`); one
+    /// that is not finite adds nothing.
+    pub fn add(
+        &mut self,
+        axis: &Vector3<f64>,
+        anchor: &Point3<f64>,
+        refit_axis: &Vector3<f64>,
+        refit_anchor: &Point3<f64>,
+    ) {
+        let angle = pokenet_geom::safe_acos(refit_axis.dot(axis).abs());
+        let off_line = point_line_distance(refit_anchor, anchor, axis);
         if angle.is_finite() && off_line.is_finite() {
-            sum_axis += angle * angle;
-            sum_anchor += off_line * off_line;
+            self.sum_axis += angle * angle;
+            self.sum_anchor += off_line * off_line;
+            self.refits += 1;
         }
     }
-    #[allow(clippy::cast_precision_loss)]
-    let k = (blocks as f64 - 1.0) / blocks as f64;
-    ((k * sum_axis).sqrt(), (k * sum_anchor).sqrt())
+
+    /// Refits added.
+    pub fn refits(&self) -> usize {
+        self.refits
+    }
+
+    /// The spread of the axis (radians) and the anchor (metres) over `n` deletions.
+    pub fn over(&self, n: usize) -> (f64, f64) {
+        #[allow(clippy::cast_precision_loss)]
+        let k = (n as f64 - 1.0) / n as f64;
+        ((k * self.sum_axis).sqrt(), (k * self.sum_anchor).sqrt())
+    }
 }
 
 fn finish(

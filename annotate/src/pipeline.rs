@@ -384,7 +384,7 @@ fn marker_jackknife(
         .keys()
         .copied()
         .collect();
-    let (mut k, mut sum_axis, mut sum_anchor) = (0usize, 0.0, 0.0);
+    let mut spread = crate::fit::AxisSpread::default();
     for id in markers {
         let Some(without) = crate::tracking::track_link_without(tracking, child, id) else {
             continue;
@@ -401,24 +401,18 @@ fn marker_jackknife(
         else {
             continue;
         };
-        let angle = pokenet_geom::safe_acos(refit_axis.direction.dot(&axis.direction).abs());
-        let off_line =
-            crate::fit::point_line_distance(&refit_axis.anchor_m, &axis.anchor_m, &axis.direction);
-        if angle.is_finite() && off_line.is_finite() {
-            k += 1;
-            sum_axis += angle * angle;
-            sum_anchor += off_line * off_line;
-        }
+        spread.add(
+            &axis.direction,
+            &axis.anchor_m,
+            &refit_axis.direction,
+            &refit_axis.anchor_m,
+        );
     }
-    if k < 2 {
+    if spread.refits() < 2 {
         return Ok(None);
     }
-    #[allow(clippy::cast_precision_loss)]
-    let scale = (k as f64 - 1.0) / k as f64;
-    Ok(Some((
-        (scale * sum_axis).sqrt().to_degrees(),
-        (scale * sum_anchor).sqrt() * 1e3,
-    )))
+    let (axis_rad, anchor_m) = spread.over(spread.refits());
+    Ok(Some((axis_rad.to_degrees(), anchor_m * 1e3)))
 }
 
 /// Largest ratio of a link's median reprojection RMS tracked again through its joint to the
@@ -666,8 +660,9 @@ pub(crate) fn relative_sigmas(
         .zip(child_sigmas)
         .zip(relative)
         .map(|((p, c), relative)| {
-            let mut sigma = p?.combined(c?);
-            sigma.covariance = relative_covariance(&p?, &c?, relative.as_ref()?);
+            let (p, c) = (p?, c?);
+            let mut sigma = p.combined(c);
+            sigma.covariance = relative_covariance(&p, &c, relative.as_ref()?);
             Some(sigma)
         })
         .collect()
@@ -675,16 +670,15 @@ pub(crate) fn relative_sigmas(
 
 /// The covariance of `parent_from_child = P⁻¹·C` (right perturbation `[ω, v]` in the child
 /// frame) from the parent's and the child's own ([`PoseSigma::covariance`]): `C`'s error
-/// enters as it is, `P`'s through the adjoint of `child_from_parent`
-/// (`P·exp(δ)` gives `P⁻¹·C·exp(−Ad(child_from_parent)·δ)`). `None` where either is missing.
+/// enters as it is, `P`'s moved into the child frame (`P·exp(δ)` gives
+/// `P⁻¹·C·exp(−Ad(child_from_parent)·δ)`, [`PoseSigma::moved`]). `None` where either is
+/// missing.
 fn relative_covariance(
     parent: &PoseSigma,
     child: &PoseSigma,
     parent_from_child: &Isometry3<f64>,
 ) -> Option<nalgebra::Matrix6<f64>> {
-    let (cp, cc) = (parent.covariance?, child.covariance?);
-    let adjoint = crate::tracking::adjoint(&parent_from_child.inverse());
-    Some(cc + adjoint * cp * adjoint.transpose())
+    Some(child.covariance? + parent.moved(parent_from_child).covariance?)
 }
 
 /// The joint fit to a relative track (`parent_from_child` per frame set; `None` with fewer than

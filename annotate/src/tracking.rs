@@ -2892,10 +2892,11 @@ pub(crate) fn retrack_link(
     let Some(views) = tracking.views.clone() else {
         return false;
     };
-    let Some((markers, frames)) = views.links.get(link) else {
+    let lt = &tracking.links[link];
+    let name = lt.name.clone();
+    let Some(input) = views_of(&views, link, &name, None) else {
         return false;
     };
-    let lt = &tracking.links[link];
     let mut constellation: BTreeMap<u32, Isometry3<f64>> = lt
         .link_from_marker
         .iter()
@@ -2908,18 +2909,9 @@ pub(crate) fn retrack_link(
     else {
         return false;
     };
-    if constellation.len() < 2 || frames.len() != reference_from_link.len() {
+    if constellation.len() < 2 || input.frames.len() != reference_from_link.len() {
         return false;
     }
-    let name = lt.name.clone();
-    let input = LinkInput {
-        name: &name,
-        markers: markers.clone(),
-        frames: frames.clone(),
-        times_s: views.times_s.clone(),
-        cameras: &views.cameras,
-        max_px: views.max_px,
-    };
     let present = rig_from_link(&views, lt);
     let rig_from_reference = views.reference_from_rig.inverse();
     let predicted: Vec<Option<Isometry3<f64>>> = reference_from_link
@@ -2944,6 +2936,33 @@ pub(crate) fn retrack_link(
         .map(|(id, x)| (*id, Transform::from_isometry(*x)))
         .collect();
     true
+}
+
+/// `link`'s views kept with the take ([`TakeViews`]) as a pose pass takes them, those of
+/// marker `left_out` (where given) left out; `None` for a link the take has no views of.
+fn views_of<'a>(
+    views: &'a TakeViews,
+    link: usize,
+    name: &'a str,
+    left_out: Option<u32>,
+) -> Option<LinkInput<'a>> {
+    let (markers, frames) = views.links.get(link)?;
+    let kept = |id: u32| Some(id) != left_out;
+    Some(LinkInput {
+        name,
+        markers: markers
+            .iter()
+            .copied()
+            .filter(|(id, _)| kept(*id))
+            .collect(),
+        frames: frames
+            .iter()
+            .map(|obs| obs.iter().filter(|o| kept(o.marker)).cloned().collect())
+            .collect(),
+        times_s: views.times_s.clone(),
+        cameras: &views.cameras,
+        max_px: views.max_px,
+    })
 }
 
 /// `lt`'s poses in the rig frame, as the pose passes take them.
@@ -2995,37 +3014,17 @@ pub(crate) fn track_link_without(
     left_out: u32,
 ) -> Option<LinkTracking> {
     let views = tracking.views.as_ref()?;
-    let (markers, frames) = views.links.get(link)?;
     let lt = &tracking.links[link];
     if !lt.link_from_marker.contains_key(&left_out) || lt.link_from_marker.len() < 2 {
         return None;
     }
+    let input = views_of(views, link, &lt.name, Some(left_out))?;
     let constellation: BTreeMap<u32, Isometry3<f64>> = lt
         .link_from_marker
         .iter()
         .filter(|(id, _)| **id != left_out)
         .map(|(id, x)| (*id, *x.isometry()))
         .collect();
-    let input = LinkInput {
-        name: &lt.name,
-        markers: markers
-            .iter()
-            .copied()
-            .filter(|(id, _)| *id != left_out)
-            .collect(),
-        frames: frames
-            .iter()
-            .map(|obs| {
-                obs.iter()
-                    .filter(|o| o.marker != left_out)
-                    .cloned()
-                    .collect()
-            })
-            .collect(),
-        times_s: views.times_s.clone(),
-        cameras: &views.cameras,
-        max_px: views.max_px,
-    };
     let present = rig_from_link(views, lt);
     let vel = velocities(&present, &input.times_s);
     let mut without = lt.clone();
