@@ -58,6 +58,11 @@ pub struct FitOptions {
     /// only, and errors that do not come from it (a marker's placement on its link, the
     /// calibration) add to every direction.
     pub anisotropy_floor: f64,
+    /// Where a link's marker groups are stitched ([`crate::stitch_detached_groups`]), whether
+    /// their poses on the link come from one fit of the joint to all their tracks with the
+    /// axis line shared, each group's pose at its zero state free (else from the dominant
+    /// group's joint alone).
+    pub shared_axis: bool,
     /// How operations (motion onsets) are found.
     pub onset: OnsetOptions,
     /// Seed of the sample consensus (results are deterministic for a seed).
@@ -79,6 +84,7 @@ impl Default for FitOptions {
             reference_point_in_child_m: None,
             anisotropic_weights: true,
             anisotropy_floor: 0.01,
+            shared_axis: true,
             onset: OnsetOptions::default(),
             seed: 0x706f_6b65,
         }

@@ -56,7 +56,13 @@
 //!    also no smaller than the spread of the joint refitted with each of the link's markers
 //!    left out in turn ([`AnnotateOptions::marker_jackknife`]): a marker's placement on its
 //!    link is one error for the whole take.
-//! 5. **States, sign, operations**: see the conventions.
+//! 5. **Marker groups of one link** never seen together ([`stitch_detached_groups`]) are
+//!    placed on each other through the joint of the group that pins it best, their states
+//!    tied where one group's sightings hand over to the other's; then every group's track
+//!    is fitted at once with one axis line shared and each group's pose at its zero free
+//!    ([`FitOptions::shared_axis`]), so each group pins the axis as well as its own views do
+//!    and the placements follow from that one joint rather than from one group's.
+//! 6. **States, sign, operations**: see the conventions.
 //!
 //! # Conventions
 //! - **Frames**: a track holds `parent_from_child` (a
@@ -101,6 +107,7 @@ mod model;
 mod onset;
 mod pipeline;
 mod qa;
+mod shared;
 mod stitch;
 mod track;
 mod tracking;

@@ -345,6 +345,18 @@ pub(crate) fn n_params(kind: JointKind, with_rot: bool) -> usize {
     }
 }
 
+/// How many of a model's first local parameters place its axis line ([`Model::perturb`]):
+/// revolute the axis and the anchor across it (4), prismatic the axis (2), rigid none. Models
+/// of one link's marker groups share these and differ in the rest (each group's pose at its
+/// zero state).
+pub(crate) fn shared_params(kind: JointKind) -> usize {
+    match kind {
+        JointKind::Rigid => 0,
+        JointKind::Prismatic => 2,
+        JointKind::Revolute => 4,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -27,8 +27,17 @@
 //! `dominant_from_group` is the mean over the group's kept frames of
 //! `(J(φ + c) · base_from_dominant(0))⁻¹ · base_from_group`, which must agree over all its
 //! frames (within [`MAX_SPREAD_DEG`] and [`MAX_SPREAD_MM`] RMS) or the group is left out. An
-//! error in the offset only shifts the group's states; the axis and anchor come from the
-//! dominant group's fit, and the final fit over the stitched track checks them again. Where
+//! error in the offset only shifts the group's states.
+//!
+//! Placed through the dominant group's joint, every group inherits that joint's errors (the
+//! dominant group of box-0041's lid pinned its axis to 0.7°; the lid's own markers, placed
+//! by it, to 0.15° by their own fit, and the stitched axis was 1.6° off). So the placements
+//! are made again ([`FitOptions::shared_axis`]): the joint is fitted to every placed group's
+//! track at once, with one axis line for all and each group's pose at its zero state free
+//! (each starting from its placement, with its own fit's inliers and noise); each group keeps
+//! its turn about the axis (or its position along it), the hand-over's offset. A group that
+//! the shared joint cannot explain (it keeps under half its inliers) leaves every placement
+//! as it was. The final fit over the stitched track checks them again. Where
 //! that fit chooses another joint type than the dominant group's, the placements were wrong
 //! after all and the link is left as it was tracked. Where the link's own markers cannot be
 //! placed but a dominant group can carry the link, the link is tracked by that group instead.
@@ -50,6 +59,7 @@ use pokenet_geom::frame::{Camera, Link, Marker};
 
 use crate::fit::point_line_distance;
 use crate::pipeline::{MIN_FIT_FRAMES, centroid_m, fit_relative, relative_poses, static_pose};
+use crate::shared::{GroupTrack, fit_shared_axis};
 use crate::{AnnotateError, FitOptions, JointFit, JointKind, StitchedSigma, Tracking};
 
 /// Longest gap between one group's last sighting and the other's first that still ties their
@@ -575,6 +585,62 @@ fn place(
     Ok((x, placements.len()))
 }
 
+/// The placed pieces' poses on the dominant piece (`placed`, `dominant_from_piece`) again
+/// from one fit of the joint to all their tracks with the axis line shared
+/// ([`fit_shared_axis`]), each starting from its placement through the dominant piece's
+/// joint and its own fit's inliers and noise. Pieces without a fit of their own keep their
+/// placement; where the shared fit fails, all do.
+fn refine_placements(pieces: &[Piece], placed: &mut [Option<Isometry3<f64>>], dominant: usize) {
+    let Some((frames, fit)) = pieces[dominant].fit.as_ref() else {
+        return;
+    };
+    let Some(axis) = fit.axis.as_ref() else {
+        return;
+    };
+    // base_from_dominant at state 0, from its inlier samples.
+    let at_zero: Vec<Isometry3<f64>> = frames
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| fit.inliers[*i])
+        .filter_map(|(i, &f)| Some(motion(fit, -fit.states[i])? * pieces[dominant].relative[f]?))
+        .collect();
+    let Some(base_from_dominant) = crate::tracking::mean_pose(&at_zero) else {
+        return;
+    };
+    let mut members = Vec::new();
+    let mut tracks = Vec::new();
+    for (k, x) in placed.iter().enumerate() {
+        let (Some(dominant_from_piece), Some((frames, own))) = (x, pieces[k].fit.as_ref()) else {
+            continue;
+        };
+        let poses: Vec<Isometry3<f64>> = frames
+            .iter()
+            .filter_map(|&f| pieces[k].relative[f])
+            .collect();
+        if poses.len() != frames.len() {
+            continue;
+        }
+        tracks.push(GroupTrack {
+            poses,
+            inliers: own.inliers.clone(),
+            at_zero: base_from_dominant * dominant_from_piece,
+            noise_m: own.sigma_position_mm * 1e-3,
+            noise_rad: own.sigma_rotation_deg.unwrap_or(f64::NAN).to_radians(),
+        });
+        members.push(k);
+    }
+    let Some(d) = members.iter().position(|&k| k == dominant) else {
+        return;
+    };
+    let Some(at_zero) = fit_shared_axis(fit.kind, &axis.direction, &axis.anchor_m, &tracks) else {
+        return;
+    };
+    let dominant_from_base = at_zero[d].inverse();
+    for (&k, base_from_piece) in members.iter().zip(&at_zero) {
+        placed[k] = Some(dominant_from_base * base_from_piece);
+    }
+}
+
 fn stitch_link(
     tracking: &mut Tracking,
     link: usize,
@@ -690,6 +756,9 @@ fn stitch_link(
             }
             Err(reason) => reasons[k] = Some(reason),
         }
+    }
+    if options.shared_axis {
+        refine_placements(&pieces, &mut placed, dominant);
     }
     let kind = pieces[dominant]
         .fit
@@ -1022,7 +1091,7 @@ mod tests {
 
     /// The inner group's views are off the same way all along (its track turns about the
     /// hinge tilted by 1.5°), and its fit pins the axis best, so the stitched joint follows
-    /// it; the front's own fit lies far outside its 1σ of that joint. The least 1σ grows by
+    /// it (also where the groups share one axis line: that is what their views say); the front's own fit lies far outside its 1σ of that joint. The least 1σ grows by
     /// the Birge ratio to the size of the disagreement, where their combination alone claimed
     /// under a third of the error.
     #[test]
@@ -1037,9 +1106,13 @@ mod tests {
         let floor = tracking.links[1].stitched_sigma.unwrap();
         let stitched = stitched_door_fit(&tracking).axis.unwrap();
         let err = angle_deg(&stitched.direction, &axis);
-        // The stitched joint follows the tilted group, and the combination alone is sure of
-        // far less than its error.
-        assert!(angle_deg(&stitched.direction, &inner.direction) < 0.2);
+        // The stitched joint follows the tilted group, whose views pin it best (with the axis
+        // shared, 0.24° from the inner group's own axis and 1.55° from the front's), and the
+        // combination alone is sure of far less than its error.
+        assert!(
+            angle_deg(&stitched.direction, &inner.direction)
+                < 0.25 * angle_deg(&stitched.direction, &front.direction)
+        );
         assert!(
             err > 2.5 * combined,
             "{err:.3}° off, combined 1σ {combined:.3}°"
