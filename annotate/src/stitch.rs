@@ -78,6 +78,22 @@ pub const CLEAR_MOTION: f64 = 3.0;
 /// A group's clear turn takes the model from groups that only slide where its axis is known
 /// to within this (1σ), degrees.
 const CLEAR_TURN_MAX_SIGMA_DEG: f64 = 2.0;
+/// A hand-over's sample that the others' polynomial misses by more than this many times
+/// their scatter is left out ([`without_wild_samples`]).
+const WILD_SIGMAS: f64 = 8.0;
+/// ... and by more than this for a revolute joint, radians (0.5°: views that agree to within
+/// it are noise, however precise the others are) ...
+const WILD_FLOOR_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+/// ... or a prismatic one, metres.
+const WILD_FLOOR_M: f64 = 0.002;
+
+/// The least miss of a wild hand-over sample in a `kind` joint's states.
+fn wild_floor(kind: JointKind) -> f64 {
+    match kind {
+        JointKind::Prismatic => WILD_FLOOR_M,
+        _ => WILD_FLOOR_RAD,
+    }
+}
 /// Samples on each side of a hand-over that tie its states, at most.
 const SIDE_SAMPLES: usize = 6;
 /// Highest degree of the polynomial in time through a hand-over's samples.
@@ -318,16 +334,18 @@ fn hand_over_offset(
     after: &[(f64, f64)],
     before_is_theta: bool,
     mid_s: f64,
+    wild_floor: f64,
 ) -> Option<HandOver> {
     if before.is_empty() || after.is_empty() {
         return None;
     }
     // Samples (time, value, whether of the later series).
-    let samples: Vec<(f64, f64, bool)> = before
+    let all: Vec<(f64, f64, bool)> = before
         .iter()
         .map(|&(t, v)| (t, v, false))
         .chain(after.iter().map(|&(t, v)| (t, v, true)))
         .collect();
+    let samples = without_wild_samples(all, mid_s, wild_floor);
     let n = samples.len();
     // The best degree by `AICc`, and the fit of the highest degree up to 1 for too few samples
     // to score any.
@@ -335,32 +353,16 @@ fn hand_over_offset(
     let mut fallback: Option<HandOver> = None;
     for degree in 0..=MAX_HAND_OVER_DEGREE {
         let k = degree + 2;
-        if n < k {
-            break;
-        }
-        // Rows: the powers of the scaled time, then −1 for samples of the later series, whose
-        // value plus `d` is the polynomial (so `d` is the earlier series minus the later).
-        let a = DMatrix::from_fn(n, k, |i, j| {
-            let (t, _, later) = samples[i];
-            if j + 1 == k {
-                if later { -1.0 } else { 0.0 }
-            } else {
-                ((t - mid_s) / SIDE_S).powi(j as i32)
+        let Some(fit) = polynomial_with_offset(&samples, degree, mid_s) else {
+            if n < k {
+                break;
             }
-        });
-        let b = DVector::from_iterator(n, samples.iter().map(|s| s.1));
-        let Ok(x) = a.clone().svd(true, true).solve(&b, 1e-12) else {
             continue;
         };
-        let Some(inverse) = (a.transpose() * &a).try_inverse() else {
-            continue;
-        };
-        let rss = (&a * &x - &b).norm_squared();
-        let d = x[k - 1];
         let estimate = HandOver {
-            c: if before_is_theta { d } else { -d },
-            leverage: inverse[(k - 1, k - 1)],
-            rss,
+            c: if before_is_theta { fit.d } else { -fit.d },
+            leverage: fit.leverage,
+            rss: fit.rss,
             dof: n - k,
         };
         if degree <= 1 {
@@ -369,7 +371,7 @@ fn hand_over_offset(
         if n > k + 1 {
             // `AICc`, with the residual floored so an exact fit does not win by −∞.
             let (nf, kf) = (n as f64, k as f64);
-            let score = nf * (rss.max(1e-14 * nf) / nf).ln()
+            let score = nf * (fit.rss.max(1e-14 * nf) / nf).ln()
                 + 2.0 * kf
                 + 2.0 * kf * (kf + 1.0) / (nf - kf - 1.0);
             if best.as_ref().is_none_or(|(s, _)| score < *s) {
@@ -380,12 +382,137 @@ fn hand_over_offset(
     best.map(|(_, e)| e).or(fallback)
 }
 
+/// One polynomial in time through a hand-over's samples with the later series offset by `d`
+/// ([`polynomial_with_offset`]).
+struct OffsetPolynomial {
+    /// Coefficients in the scaled time `(t − mid) / SIDE_S`, lowest first.
+    coefficients: Vec<f64>,
+    /// The earlier series minus the later.
+    d: f64,
+    /// `(AᵀA)⁻¹` at `d`.
+    leverage: f64,
+    rss: f64,
+}
+
+impl OffsetPolynomial {
+    /// What it predicts for a sample at `t_s` of the later series or not.
+    fn predict(&self, t_s: f64, later: bool, mid_s: f64) -> f64 {
+        let x = (t_s - mid_s) / SIDE_S;
+        let p: f64 = self
+            .coefficients
+            .iter()
+            .rev()
+            .fold(0.0, |acc, c| acc * x + c);
+        if later { p - self.d } else { p }
+    }
+}
+
+/// The least-squares fit of a `degree` polynomial and the offset `d` to `samples` (time,
+/// value, whether of the later series); `None` for fewer samples than unknowns or a singular
+/// system (no sample of one series).
+fn polynomial_with_offset(
+    samples: &[(f64, f64, bool)],
+    degree: usize,
+    mid_s: f64,
+) -> Option<OffsetPolynomial> {
+    let n = samples.len();
+    let k = degree + 2;
+    if n < k {
+        return None;
+    }
+    // Rows: the powers of the scaled time, then −1 for samples of the later series, whose
+    // value plus `d` is the polynomial (so `d` is the earlier series minus the later).
+    let a = DMatrix::from_fn(n, k, |i, j| {
+        let (t, _, later) = samples[i];
+        if j + 1 == k {
+            if later { -1.0 } else { 0.0 }
+        } else {
+            ((t - mid_s) / SIDE_S).powi(j as i32)
+        }
+    });
+    let b = DVector::from_iterator(n, samples.iter().map(|s| s.1));
+    let x = a.clone().svd(true, true).solve(&b, 1e-12).ok()?;
+    let inverse = (a.transpose() * &a).try_inverse()?;
+    Some(OffsetPolynomial {
+        coefficients: x.iter().take(k - 1).copied().collect(),
+        d: x[k - 1],
+        leverage: inverse[(k - 1, k - 1)],
+        rss: (&a * &x - &b).norm_squared(),
+    })
+}
+
+/// A hand-over's samples without those that the others, through one polynomial of the
+/// highest degree they allow, miss by more than [`WILD_SIGMAS`] times their own scatter, by
+/// more than `floor` ([`wild_floor`]) and by more than half of what the rest of its side
+/// moved over its stretch (under 0.4 s, a state that far from its neighbours' is no motion):
+/// a view flipped or seen at a grazing angle as a group
+/// leaves sight gives a state far off its neighbours' (dishwasher-0026's door: one state
+/// 2.4 rad off the five before it), and in a fit of a dozen samples it shifts the offset,
+/// and with it every state the hand-over ties (by 14° there). One at a time, the worst first,
+/// while both series keep two samples.
+fn without_wild_samples(
+    mut samples: Vec<(f64, f64, bool)>,
+    mid_s: f64,
+    floor: f64,
+) -> Vec<(f64, f64, bool)> {
+    loop {
+        let count = |later: bool| samples.iter().filter(|s| s.2 == later).count();
+        let degree = (1..=MAX_HAND_OVER_DEGREE)
+            .rev()
+            .find(|d| samples.len() >= d + 2 + 3)
+            .unwrap_or(0);
+        let mut worst: Option<(usize, f64)> = None;
+        for i in 0..samples.len() {
+            if count(samples[i].2) <= 2 {
+                continue;
+            }
+            let mut others = samples.clone();
+            let (t, v, later) = others.remove(i);
+            let Some(fit) = polynomial_with_offset(&others, degree, mid_s) else {
+                continue;
+            };
+            let dof = others.len().saturating_sub(degree + 2);
+            if dof == 0 {
+                continue;
+            }
+            let sigma = (fit.rss / dof as f64).sqrt();
+            let miss = (v - fit.predict(t, later, mid_s)).abs();
+            // What the rest of its side moved over its stretch: a precise side that the
+            // polynomial follows less well than its scatter (a door that speeds up into the
+            // gap) is no wild sample.
+            let (lo, hi) = others
+                .iter()
+                .filter(|s| s.2 == later)
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                    (lo.min(s.1), hi.max(s.1))
+                });
+            if miss > floor && miss > WILD_SIGMAS * sigma && miss > 0.5 * (hi - lo) {
+                let ratio = miss / sigma.max(1e-300);
+                if worst.is_none_or(|(_, r)| ratio > r) {
+                    worst = Some((i, ratio));
+                }
+            }
+        }
+        match worst {
+            Some((i, _)) => {
+                samples.remove(i);
+            }
+            None => return samples,
+        }
+    }
+}
+
 /// The offset `c` with `θ ≈ φ + c` from hand-overs between the two state series
 /// ([`hand_over_offset`]) and from frame sets where both are known; `None` where nothing ties
 /// them. The estimates are combined by their weighted median, each weighted by its inverse
 /// variance: its fit's residual variance times its leverage, so a long gap, few samples,
 /// scattered ones or a curve the polynomial misses count less.
-fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> Option<f64> {
+fn state_offset(
+    theta: &[Option<f64>],
+    phi: &[Option<f64>],
+    times_s: &[f64],
+    kind: JointKind,
+) -> Option<f64> {
     // Frame sets with exactly one of the two: (frame set, whether it is θ's).
     let alone: Vec<(usize, bool)> = theta
         .iter()
@@ -433,6 +560,7 @@ fn state_offset(theta: &[Option<f64>], phi: &[Option<f64>], times_s: &[f64]) -> 
             &side(after, b, false),
             a_theta,
             0.5 * (times_s[a] + times_s[b]),
+            wild_floor(kind),
         ));
     }
     // (estimate, variance): the hand-over's own residual variance (lack of fit included: a
@@ -557,8 +685,8 @@ fn place(
     // The kept samples hand over where they can. Where dropping the others leaves no
     // hand-over close enough, all samples do: a lid seen over a few degrees only can look
     // like a slide whose inliers are its rests.
-    let c = state_offset(&theta_inliers, &phi_kept, times_s)
-        .or_else(|| state_offset(&theta, &phi, times_s))
+    let c = state_offset(&theta_inliers, &phi_kept, times_s, fit.kind)
+        .or_else(|| state_offset(&theta, &phi, times_s, fit.kind))
         .ok_or("no hand-over ties its state to the moving group's")?;
     // Placements from every view (their scatter judges the group), their mean from the kept.
     let mut placements = Vec::new();
@@ -1300,12 +1428,24 @@ mod tests {
         // The turn speeds up across a 0.2 s gap: straight lines through four samples on
         // either side miss each other there by 0.011 rad (0.6°).
         let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.0);
-        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
         assert!((c - 0.3).abs() < 2e-3, "{c}");
         // Scattered samples are followed by a lower degree, not chased.
         let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.02);
-        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
         assert!((c - 0.3).abs() < 0.03, "{c}");
+    }
+
+    /// dishwasher-0026: the last view of the door's front markers before the hand-over gave a
+    /// state 2.4 rad off the five before it, and the offset it tied put every state after
+    /// the hand-over 14° off. The wild sample is left out of the hand-over's polynomial.
+    #[test]
+    fn a_wild_state_at_a_hand_over_does_not_shift_the_offset() {
+        let (mut theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.002);
+        let last = theta.iter().rposition(Option::is_some).unwrap();
+        theta[last] = theta[last].map(|q| q - 2.4);
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        assert!((c - 0.3).abs() < 0.01, "{c}");
     }
 
     #[test]
@@ -1337,9 +1477,9 @@ mod tests {
             .zip(&times_s)
             .map(|(v, &t)| v.filter(|_| t > 1.5))
             .collect();
-        let scattered = state_offset(&late, &phi, &times_s).unwrap();
+        let scattered = state_offset(&late, &phi, &times_s, JointKind::Revolute).unwrap();
         assert!(scattered - 0.3 > 1e-3, "{scattered}");
-        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
         assert!((c - 0.3).abs() < 1e-6, "{c}");
     }
 
@@ -1355,14 +1495,14 @@ mod tests {
             .iter()
             .map(|&t| (t >= 1.2 - 1e-9).then_some(0.8 * t - 0.3))
             .collect();
-        let c = state_offset(&theta, &phi, &times_s).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
         assert!((c - 0.3).abs() < 1e-9, "{c}");
         // Too far apart: nothing ties them.
         let late: Vec<Option<f64>> = times_s
             .iter()
             .map(|&t| (t >= 1.7 - 1e-9).then_some(0.8 * t - 0.3))
             .collect();
-        assert!(state_offset(&theta, &late, &times_s).is_none());
+        assert!(state_offset(&theta, &late, &times_s, JointKind::Revolute).is_none());
     }
 
     #[test]

@@ -536,6 +536,10 @@ struct EvalSummary {
     anchor_mm_median: Option<f64>,
     state_deg_median: Option<f64>,
     state_mm_median: Option<f64>,
+    /// The 95th percentiles of the joints' mean state errors: a joint whose states are off
+    /// over a stretch of its take (a stitched link's hand-over) is one of a few.
+    state_deg_p95: Option<f64>,
+    state_mm_p95: Option<f64>,
     type_accuracy: f64,
     count_accuracy: f64,
     order_accuracy: Option<f64>,
@@ -675,6 +679,8 @@ fn summarise(evals: &[TakeEval]) -> EvalSummary {
         anchor_mm_median: percentile(&anchor, 0.5),
         state_deg_median: percentile(&state_deg, 0.5),
         state_mm_median: percentile(&state_mm, 0.5),
+        state_deg_p95: percentile(&state_deg, 0.95),
+        state_mm_p95: percentile(&state_mm, 0.95),
         type_accuracy: joints
             .iter()
             .filter(|j| j.kind == Some(j.true_kind))
@@ -790,6 +796,12 @@ fn eval_text(s: &EvalSummary) -> String {
                 ),
                 "≤ 0.3 ° / ≤ 1 mm".into(),
                 met(g.state),
+            ],
+            vec![
+                "state error p95 (revolute / prismatic)".into(),
+                format!("{} ° / {} mm", f(s.state_deg_p95, 3), f(s.state_mm_p95, 2)),
+                "-".into(),
+                "-".into(),
             ],
             vec![
                 "type / count / order correct".into(),
