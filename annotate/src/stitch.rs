@@ -21,8 +21,13 @@
 //! a door that speeds up across the gap is followed rather than cut by straight lines; where
 //! both are seen at once they are compared directly. These estimates are combined by their
 //! weighted median, weighted by inverse variance (the gap's leverage times the samples'
-//! noise). Only samples the fits keep hand over: the dominant group's inliers, and the
-//! group's own fit's inliers where that fit moves (a view seen at a grazing angle as a group
+//! noise). A sample that the others' polynomial misses by far more than their scatter and
+//! than half of what its side moved is left out of it (a view flipped as a group leaves
+//! sight). Where every hand-over that ties a group has a side at rest and no frame set sees
+//! both, the link may have started or ended a swing while neither was seen, which no
+//! polynomial through the two sides follows: the QA warns that the states of one of them may
+//! be off by that swing. Only samples the fits keep hand over: the dominant group's inliers,
+//! and the group's own fit's inliers where that fit moves (a view seen at a grazing angle as a group
 //! leaves sight can be far off); where that leaves no hand-over, all samples do. Then
 //! `dominant_from_group` is the mean over the group's kept frames of
 //! `(J(φ + c) · base_from_dominant(0))⁻¹ · base_from_group`, which must agree over all its
@@ -86,6 +91,19 @@ const WILD_SIGMAS: f64 = 8.0;
 const WILD_FLOOR_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 /// ... or a prismatic one, metres.
 const WILD_FLOOR_M: f64 = 0.002;
+
+/// A hand-over side whose states span at most this, radians (2°), stands still ...
+const STILL_SPAN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+/// ... or metres.
+const STILL_SPAN_M: f64 = 0.005;
+
+/// The most a still side's states span in a `kind` joint's states.
+fn still_span(kind: JointKind) -> f64 {
+    match kind {
+        JointKind::Prismatic => STILL_SPAN_M,
+        _ => STILL_SPAN_RAD,
+    }
+}
 
 /// The least miss of a wild hand-over sample in a `kind` joint's states.
 fn wild_floor(kind: JointKind) -> f64 {
@@ -502,6 +520,19 @@ fn without_wild_samples(
     }
 }
 
+/// The offset between two groups' states ([`state_offset`]).
+#[derive(Debug, Clone, Copy)]
+struct Offset {
+    /// `c` with `θ ≈ φ + c`, rad or m.
+    c: f64,
+    /// Whether only hand-overs with a side at rest tie it (and no frame set sees both): the
+    /// link may have started or ended a motion within the gap, which no polynomial through
+    /// the two sides follows, and what it moved there is then missing from `c` (box-0008's
+    /// lid swung open while neither group was seen, its inner group first seen as the lid
+    /// slowed near the top; the open states were labelled 25° short).
+    across_a_rest: bool,
+}
+
 /// The offset `c` with `θ ≈ φ + c` from hand-overs between the two state series
 /// ([`hand_over_offset`]) and from frame sets where both are known; `None` where nothing ties
 /// them. The estimates are combined by their weighted median, each weighted by its inverse
@@ -512,7 +543,7 @@ fn state_offset(
     phi: &[Option<f64>],
     times_s: &[f64],
     kind: JointKind,
-) -> Option<f64> {
+) -> Option<Offset> {
     // Frame sets with exactly one of the two: (frame set, whether it is θ's).
     let alone: Vec<(usize, bool)> = theta
         .iter()
@@ -555,19 +586,33 @@ fn state_offset(
             continue;
         }
         let (before, after) = if a_theta { (theta, phi) } else { (phi, theta) };
-        hand_overs.extend(hand_over_offset(
-            &side(before, a, true),
-            &side(after, b, false),
-            a_theta,
-            0.5 * (times_s[a] + times_s[b]),
-            wild_floor(kind),
-        ));
+        let (before, after) = (side(before, a, true), side(after, b, false));
+        let still = |side: &[(f64, f64)]| {
+            let (lo, hi) = side
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                    (lo.min(s.1), hi.max(s.1))
+                });
+            hi - lo <= still_span(kind)
+        };
+        let across_a_rest = still(&before) || still(&after);
+        hand_overs.extend(
+            hand_over_offset(
+                &before,
+                &after,
+                a_theta,
+                0.5 * (times_s[a] + times_s[b]),
+                wild_floor(kind),
+            )
+            .map(|h| (h, across_a_rest)),
+        );
     }
+    let across_a_rest = hand_overs.iter().all(|(_, rest)| *rest);
     // (estimate, variance): the hand-over's own residual variance (lack of fit included: a
     // line through a door that speeds up, a far-off view left in) times its leverage.
     let mut estimates: Vec<(f64, Option<f64>)> = hand_overs
         .iter()
-        .map(|h| {
+        .map(|(h, _)| {
             let variance = (h.dof > 0).then(|| (h.rss / h.dof as f64).max(1e-14) * h.leverage);
             (h.c, variance)
         })
@@ -588,7 +633,11 @@ fn state_offset(
             (m >= 3 && sigma > 0.0).then(|| sigma * sigma * std::f64::consts::FRAC_PI_2 / m as f64);
         estimates.push((median, variance));
     }
-    weighted_median(&mut estimates)
+    let tied_directly = !direct.is_empty();
+    weighted_median(&mut estimates).map(|c| Offset {
+        c,
+        across_a_rest: across_a_rest && !tied_directly,
+    })
 }
 
 /// The weighted median of `(value, variance)` estimates, each weighted by its inverse
@@ -629,7 +678,7 @@ fn place(
     dominant: &Piece,
     piece: &Piece,
     times_s: &[f64],
-) -> Result<(Isometry3<f64>, usize), String> {
+) -> Result<(Isometry3<f64>, usize, bool), String> {
     let (frames, fit) = dominant
         .fit
         .as_ref()
@@ -685,7 +734,7 @@ fn place(
     // The kept samples hand over where they can. Where dropping the others leaves no
     // hand-over close enough, all samples do: a lid seen over a few degrees only can look
     // like a slide whose inliers are its rests.
-    let c = state_offset(&theta_inliers, &phi_kept, times_s, fit.kind)
+    let Offset { c, across_a_rest } = state_offset(&theta_inliers, &phi_kept, times_s, fit.kind)
         .or_else(|| state_offset(&theta, &phi, times_s, fit.kind))
         .ok_or("no hand-over ties its state to the moving group's")?;
     // Placements from every view (their scatter judges the group), their mean from the kept.
@@ -710,7 +759,7 @@ fn place(
             placements.len()
         ));
     }
-    Ok((x, placements.len()))
+    Ok((x, placements.len(), across_a_rest))
 }
 
 /// The placed pieces' poses on the dominant piece (`placed`, `dominant_from_piece`) again
@@ -830,7 +879,7 @@ fn stitch_link(
                     .is_some_and(|a| a.axis_sigma_deg <= CLEAR_TURN_MAX_SIGMA_DEG)
             })
     });
-    type Placements = Vec<Result<(Isometry3<f64>, usize), String>>;
+    type Placements = Vec<Result<(Isometry3<f64>, usize, bool), String>>;
     /// Placed groups, no slide beside a clear turn, a clear motion, the sharpness of its own
     /// axis (its 1σ, negated), motion score.
     type Rank = (usize, bool, bool, f64, f64);
@@ -839,7 +888,7 @@ fn stitch_link(
         let placements: Placements = (0..pieces.len())
             .map(|k| {
                 if k == d {
-                    Ok((Isometry3::identity(), 0))
+                    Ok((Isometry3::identity(), 0, false))
                 } else if pieces[k].relative.iter().flatten().count() < MIN_PLACE_FRAMES {
                     Err("it is seen too rarely".to_string())
                 } else {
@@ -876,11 +925,13 @@ fn stitch_link(
     let mut placed: Vec<Option<Isometry3<f64>>> = vec![None; pieces.len()];
     let mut reasons: Vec<Option<String>> = vec![None; pieces.len()];
     let mut frame_sets = vec![0; pieces.len()];
+    let mut across_a_rest = vec![false; pieces.len()];
     for (k, p) in placements.into_iter().enumerate() {
         match p {
-            Ok((x, n)) => {
+            Ok((x, n, rest)) => {
                 placed[k] = Some(x);
                 frame_sets[k] = n;
+                across_a_rest[k] = rest;
             }
             Err(reason) => reasons[k] = Some(reason),
         }
@@ -942,6 +993,20 @@ fn stitch_link(
                 frame_sets[k]
             }
         ));
+        let rest = if k == dominant {
+            across_a_rest[0]
+        } else {
+            across_a_rest[k]
+        };
+        if rest {
+            warnings.push(format!(
+                "link {name:?}: the states of markers {:?} were tied to its other markers' only \
+                 across hand-overs where one of them was at rest; what the link moved while \
+                 neither was seen is missing from the states of one of them, which may be off \
+                 by as much",
+                group.group_from_marker.keys().collect::<Vec<_>>(),
+            ));
+        }
     }
     let mut k = 0;
     detached.retain_mut(|g| {
@@ -1428,11 +1493,15 @@ mod tests {
         // The turn speeds up across a 0.2 s gap: straight lines through four samples on
         // either side miss each other there by 0.011 rad (0.6°).
         let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.0);
-        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute)
+            .unwrap()
+            .c;
         assert!((c - 0.3).abs() < 2e-3, "{c}");
         // Scattered samples are followed by a lower degree, not chased.
         let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.02);
-        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute)
+            .unwrap()
+            .c;
         assert!((c - 0.3).abs() < 0.03, "{c}");
     }
 
@@ -1444,7 +1513,9 @@ mod tests {
         let (mut theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.002);
         let last = theta.iter().rposition(Option::is_some).unwrap();
         theta[last] = theta[last].map(|q| q - 2.4);
-        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute)
+            .unwrap()
+            .c;
         assert!((c - 0.3).abs() < 0.01, "{c}");
     }
 
@@ -1477,10 +1548,47 @@ mod tests {
             .zip(&times_s)
             .map(|(v, &t)| v.filter(|_| t > 1.5))
             .collect();
-        let scattered = state_offset(&late, &phi, &times_s, JointKind::Revolute).unwrap();
+        let scattered = state_offset(&late, &phi, &times_s, JointKind::Revolute)
+            .unwrap()
+            .c;
         assert!(scattered - 0.3 > 1e-3, "{scattered}");
-        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute)
+            .unwrap()
+            .c;
         assert!((c - 0.3).abs() < 1e-6, "{c}");
+    }
+
+    /// box-0008: the lid rests shut while its front markers are seen and slows near the top
+    /// once its inner ones are, and it swung open while neither was seen. The hand-over
+    /// cannot see that motion; the offset says so, where a turn seen on both sides does not.
+    #[test]
+    fn a_hand_over_with_a_side_at_rest_is_flagged() {
+        let times_s: Vec<f64> = (0..30).map(|f| f64::from(f) / 15.0).collect();
+        let theta: Vec<Option<f64>> = times_s
+            .iter()
+            .enumerate()
+            .map(|(f, &t)| (t <= 1.0 + 1e-9).then_some(1e-3 * jitter(f)))
+            .collect();
+        // Open by 0.85 rad from 1.0 s to 1.3 s; φ = θ − 0.3.
+        let phi: Vec<Option<f64>> = times_s
+            .iter()
+            .enumerate()
+            .map(|(f, &t)| (t >= 1.3 - 1e-9).then_some(0.85 - 0.3 + 1e-3 * jitter(f + 100)))
+            .collect();
+        let offset = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        assert!(offset.across_a_rest);
+        assert!((offset.c + 0.55).abs() < 0.01, "{}", offset.c);
+        // Seen again as it slows towards the top: φ still turning after the gap.
+        let phi_slowing: Vec<Option<f64>> = times_s
+            .iter()
+            .map(|&t| (t >= 1.3 - 1e-9).then(|| 0.55 + 0.2 * (1.0 - (-(t - 1.3) * 4.0).exp())))
+            .collect();
+        let offset = state_offset(&theta, &phi_slowing, &times_s, JointKind::Revolute).unwrap();
+        assert!(offset.across_a_rest);
+        // Turning on both sides of the gap: the polynomial follows it.
+        let (theta, phi, times_s) = turning_hand_over(1.6, 1.8, 0.0);
+        let offset = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        assert!(!offset.across_a_rest);
     }
 
     #[test]
@@ -1495,7 +1603,9 @@ mod tests {
             .iter()
             .map(|&t| (t >= 1.2 - 1e-9).then_some(0.8 * t - 0.3))
             .collect();
-        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute).unwrap();
+        let c = state_offset(&theta, &phi, &times_s, JointKind::Revolute)
+            .unwrap()
+            .c;
         assert!((c - 0.3).abs() < 1e-9, "{c}");
         // Too far apart: nothing ties them.
         let late: Vec<Option<f64>> = times_s
