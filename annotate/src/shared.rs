@@ -44,16 +44,20 @@ pub(crate) struct GroupTrack {
 
 /// Fits one `kind` joint to every group's track (full poses) with one axis line, starting
 /// from `direction` and `anchor_m`, each group's residuals scaled by its noise; returns each
-/// group's pose at the zero state (`parent_from_group`). `None` for a rigid joint, for fewer than two groups, where a group keeps
-/// fewer than [`MIN_GROUP_INLIERS`] inliers, or where the fit does not converge to finite
-/// figures, or where a group keeps under [`MIN_KEPT_SHARE`] of its starting inliers.
+/// group's pose at the zero state (`parent_from_group`). `None` for a rigid joint, for fewer
+/// than two groups (or a group whose inliers are not one per pose), where a group keeps
+/// fewer than [`MIN_GROUP_INLIERS`] inliers or under [`MIN_KEPT_SHARE`] of its starting
+/// ones, or where the fit does not converge to finite figures.
 pub(crate) fn fit_shared_axis(
     kind: JointKind,
     direction: &Unit<Vector3<f64>>,
     anchor_m: &Point3<f64>,
     groups: &[GroupTrack],
 ) -> Option<Vec<Isometry3<f64>>> {
-    if kind == JointKind::Rigid || groups.len() < 2 {
+    if kind == JointKind::Rigid
+        || groups.len() < 2
+        || groups.iter().any(|g| g.inliers.len() != g.poses.len())
+    {
         return None;
     }
     let noise: Vec<Noise> = groups

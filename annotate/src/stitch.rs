@@ -27,8 +27,8 @@
 //! both, the link may have started or ended a swing while neither was seen, which no
 //! polynomial through the two sides follows: the QA warns that the states of one of them may
 //! be off by that swing. Only samples the fits keep hand over: the dominant group's inliers,
-//! and the group's own fit's inliers where that fit moves (a view seen at a grazing angle as a group
-//! leaves sight can be far off); where that leaves no hand-over, all samples do. Then
+//! and the group's own fit's inliers where that fit moves (a view seen at a grazing angle as
+//! a group leaves sight can be far off); where that leaves no hand-over, all samples do. Then
 //! `dominant_from_group` is the mean over the group's kept frames of
 //! `(J(φ + c) · base_from_dominant(0))⁻¹ · base_from_group`, which must agree over all its
 //! frames (within [`MAX_SPREAD_DEG`] and [`MAX_SPREAD_MM`] RMS) or the group is left out. An
@@ -463,11 +463,10 @@ fn polynomial_with_offset(
 /// highest degree they allow, miss by more than [`WILD_SIGMAS`] times their own scatter, by
 /// more than `floor` ([`wild_floor`]) and by more than half of what the rest of its side
 /// moved over its stretch (under 0.4 s, a state that far from its neighbours' is no motion):
-/// a view flipped or seen at a grazing angle as a group
-/// leaves sight gives a state far off its neighbours' (dishwasher-0026's door: one state
-/// 2.4 rad off the five before it), and in a fit of a dozen samples it shifts the offset,
-/// and with it every state the hand-over ties (by 14° there). One at a time, the worst first,
-/// while both series keep two samples.
+/// a view flipped or seen at a grazing angle as a group leaves sight gives a state far off
+/// its neighbours' (dishwasher-0026's door: one state 2.4 rad off the five before it), and in
+/// a fit of a dozen samples it shifts the offset, and with it every state the hand-over ties
+/// (by 14° there). One at a time, the worst first, while both series keep two samples.
 fn without_wild_samples(
     mut samples: Vec<(f64, f64, bool)>,
     mid_s: f64,
@@ -1284,9 +1283,10 @@ mod tests {
 
     /// The inner group's views are off the same way all along (its track turns about the
     /// hinge tilted by 1.5°), and its fit pins the axis best, so the stitched joint follows
-    /// it (also where the groups share one axis line: that is what their views say); the front's own fit lies far outside its 1σ of that joint. The least 1σ grows by
-    /// the Birge ratio to the size of the disagreement, where their combination alone claimed
-    /// under a third of the error.
+    /// it (also where the groups share one axis line: that is what their views say); the
+    /// front's own fit lies far outside its 1σ of that joint. The least 1σ grows by the Birge
+    /// ratio to the size of the disagreement, where their combination alone claimed under a
+    /// third of the error.
     #[test]
     fn a_stitched_sigma_grows_where_the_groups_own_fits_disagree_with_the_stitched_joint() {
         let (mut tracking, axis, _) =
