@@ -754,7 +754,7 @@ fn project_all(m: &Model, ctx: &Context<'_>, noise: Noise, states: &mut Vec<f64>
 
 /// Unwraps revolute states along time: each inlier within π of the previous inlier, each
 /// outlier within π of the last inlier before it (outliers never carry the unwrapping).
-fn unwrap_by_inliers(states: &mut [f64], inliers: &[bool]) {
+pub(crate) fn unwrap_by_inliers(states: &mut [f64], inliers: &[bool]) {
     let mut last: Option<f64> = None;
     for (q, &inlier) in states.iter_mut().zip(inliers) {
         if let Some(prev) = last {

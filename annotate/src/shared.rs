@@ -109,9 +109,8 @@ pub(crate) fn fit_shared_axis(
             .map(|s| model.project(s, noise.sigma_p, noise.sigma_r))
             .collect();
         if kind == JointKind::Revolute {
-            for i in 1..q.len() {
-                q[i] = q[i - 1] + wrap_angle(q[i] - q[i - 1]);
-            }
+            let every = vec![true; q.len()];
+            crate::fit::unwrap_by_inliers(&mut q, &every);
         }
         models.push(model);
         states.push(q);

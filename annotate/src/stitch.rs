@@ -497,13 +497,8 @@ fn without_wild_samples(
             // What the rest of its side moved over its stretch: a precise side that the
             // polynomial follows less well than its scatter (a door that speeds up into the
             // gap) is no wild sample.
-            let (lo, hi) = others
-                .iter()
-                .filter(|s| s.2 == later)
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
-                    (lo.min(s.1), hi.max(s.1))
-                });
-            if miss > floor && miss > WILD_SIGMAS * sigma && miss > 0.5 * (hi - lo) {
+            let moved = span(others.iter().filter(|s| s.2 == later).map(|s| s.1));
+            if miss > floor && miss > WILD_SIGMAS * sigma && miss > 0.5 * moved {
                 let ratio = miss / sigma.max(1e-300);
                 if worst.is_none_or(|(_, r)| ratio > r) {
                     worst = Some((i, ratio));
@@ -517,6 +512,14 @@ fn without_wild_samples(
             None => return samples,
         }
     }
+}
+
+/// How far apart the largest and the smallest of `values` are (−∞ for none).
+fn span(values: impl Iterator<Item = f64>) -> f64 {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
+    });
+    hi - lo
 }
 
 /// The offset between two groups' states ([`state_offset`]).
@@ -586,14 +589,7 @@ fn state_offset(
         }
         let (before, after) = if a_theta { (theta, phi) } else { (phi, theta) };
         let (before, after) = (side(before, a, true), side(after, b, false));
-        let still = |side: &[(f64, f64)]| {
-            let (lo, hi) = side
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
-                    (lo.min(s.1), hi.max(s.1))
-                });
-            hi - lo <= still_span(kind)
-        };
+        let still = |side: &[(f64, f64)]| span(side.iter().map(|s| s.1)) <= still_span(kind);
         let across_a_rest = still(&before) || still(&after);
         hand_overs.extend(
             hand_over_offset(
