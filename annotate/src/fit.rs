@@ -767,9 +767,9 @@ pub(crate) fn unwrap_by_inliers(states: &mut [f64], inliers: &[bool]) {
 }
 
 /// Re-projects the outliers' states, unwrapped next to the previous sample's state.
-fn project_outliers(
+pub(crate) fn project_outliers(
     m: &Model,
-    ctx: &Context<'_>,
+    samples: &[Sample],
     noise: Noise,
     states: &mut [f64],
     inliers: &[bool],
@@ -778,7 +778,7 @@ fn project_outliers(
         if inliers[i] {
             continue;
         }
-        let q = m.project(&ctx.samples[i], noise.sigma_p, noise.sigma_r);
+        let q = m.project(&samples[i], noise.sigma_p, noise.sigma_r);
         states[i] = if m.kind == JointKind::Revolute && i > 0 {
             states[i - 1] + wrap_angle(q - states[i - 1])
         } else {
@@ -1005,13 +1005,13 @@ fn fit_candidate(kind: JointKind, ctx: &Context<'_>, rng: &mut ChaCha8Rng) -> Op
             &centroid,
             2,
         );
-        project_outliers(&model, ctx, noise, &mut states, &inliers);
+        project_outliers(&model, ctx.samples, noise, &mut states, &inliers);
     }
     let everything = vec![true; n];
     if em_stride > 1 {
         project_outliers(
             &model,
-            ctx,
+            ctx.samples,
             noise,
             &mut states,
             &active.iter().map(|a| !a).collect::<Vec<_>>(),
@@ -1040,7 +1040,7 @@ fn fit_candidate(kind: JointKind, ctx: &Context<'_>, rng: &mut ChaCha8Rng) -> Op
         &centroid,
         12,
     );
-    project_outliers(&model, ctx, noise, &mut states, &inliers);
+    project_outliers(&model, ctx.samples, noise, &mut states, &inliers);
     if model.kind == JointKind::Revolute {
         unwrap_by_inliers(&mut states, &inliers);
     }

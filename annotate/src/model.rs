@@ -179,7 +179,7 @@ impl Model {
         m.is_finite().then_some(m)
     }
 
-    fn is_finite(&self) -> bool {
+    pub fn is_finite(&self) -> bool {
         self.axis.iter().all(|v| v.is_finite())
             && self.anchor.iter().all(|v| v.is_finite())
             && self.p0.iter().all(|v| v.is_finite())

@@ -16,7 +16,7 @@
 use nalgebra::{Isometry3, Point3, Translation3, Unit, Vector3};
 
 use crate::lm::{self, Noise};
-use crate::model::{JointKind, Model, Sample, wrap_angle};
+use crate::model::{JointKind, Model, Sample};
 
 /// Squared scaled residual (6 components: a chi-square with 6 degrees of freedom at
 /// 99.9 %) beyond which a group's sample is an outlier of the shared fit.
@@ -163,35 +163,21 @@ pub(crate) fn fit_shared_axis(
             .zip(&mut inliers)
             .zip(&noise)
         {
+            // The outliers' states: what best explains each, next to its neighbour's.
+            crate::fit::project_outliers(m, s, *noise, q, i);
             let mut r = [0.0; 6];
             for (k, sample) in s.iter().enumerate() {
-                if !i[k] {
-                    // The state that best explains it, next to its neighbour's.
-                    let p = m.project(sample, noise.sigma_p, noise.sigma_r);
-                    q[k] = match (kind, k) {
-                        (JointKind::Revolute, k) if k > 0 => q[k - 1] + wrap_angle(p - q[k - 1]),
-                        _ => p,
-                    };
-                }
                 let n = m.residual(sample, q[k], noise.sigma_p, noise.sigma_r, &mut r);
                 i[k] = r[..n].iter().map(|v| v * v).sum::<f64>() <= OUTLIER_CHI2;
             }
         }
     }
-    let at_zero: Vec<Isometry3<f64>> = models
-        .iter()
-        .map(|m| Isometry3::from_parts(Translation3::from(m.p0), m.r0))
-        .collect();
-    at_zero
-        .iter()
-        .all(|x| {
-            x.translation
-                .vector
-                .iter()
-                .chain(x.rotation.coords.iter())
-                .all(|v| v.is_finite())
-        })
-        .then_some(at_zero)
+    models.iter().all(Model::is_finite).then(|| {
+        models
+            .iter()
+            .map(|m| Isometry3::from_parts(Translation3::from(m.p0), m.r0))
+            .collect()
+    })
 }
 
 #[cfg(test)]

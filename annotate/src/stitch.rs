@@ -132,6 +132,21 @@ struct Piece {
     fit: Option<(Vec<usize>, JointFit)>,
 }
 
+impl Piece {
+    /// `base_from_piece` at its fit's state zero: the mean over the fit's inliers of
+    /// `J(−θ) · base_from_piece`; `None` without a fit with an axis or inliers.
+    fn at_zero(&self) -> Option<Isometry3<f64>> {
+        let (frames, fit) = self.fit.as_ref()?;
+        let at_zero: Vec<Isometry3<f64>> = frames
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| fit.inliers[*i])
+            .filter_map(|(i, &f)| Some(motion(fit, -fit.states[i])? * self.relative[f]?))
+            .collect();
+        crate::tracking::mean_pose(&at_zero)
+    }
+}
+
 /// Places the detached marker groups of every link on the link where the data allow it (see
 /// the module docs), stitching their frame sets into the link's track; returns what it did
 /// as warnings. Groups it cannot place stay in `detached`, with a warning that their views are
@@ -683,22 +698,18 @@ fn place(
         .as_ref()
         .ok_or_else(|| "the joint has no axis".to_string())?;
     let n = times_s.len();
-    // base_from_dominant at state 0 from its inlier samples; its states θ, and those of its
-    // inliers, to hand over.
-    let mut at_zero = Vec::new();
+    let base_from_zero = dominant
+        .at_zero()
+        .ok_or("the moving group has no inlier samples")?;
+    // Its states θ, and those of its inliers, to hand over.
     let mut theta = vec![None; n];
     let mut theta_inliers = vec![None; n];
     for (i, &f) in frames.iter().enumerate() {
         theta[f] = Some(fit.states[i]);
-        if fit.inliers[i]
-            && let (Some(j), Some(p)) = (motion(fit, -fit.states[i]), dominant.relative[f])
-        {
+        if fit.inliers[i] {
             theta_inliers[f] = Some(fit.states[i]);
-            at_zero.push(j * p);
         }
     }
-    let base_from_zero =
-        crate::tracking::mean_pose(&at_zero).ok_or("the moving group has no inlier samples")?;
     // The piece's views that its own fit keeps where that fit moves (a view seen at a grazing
     // angle as a group leaves sight can be far off, and one at either end of a hand-over
     // would shift every state it ties); all of them where it stands still or has no fit.
@@ -763,20 +774,13 @@ fn place(
 /// joint and its own fit's inliers and noise. Pieces without a fit of their own keep their
 /// placement; where the shared fit fails, all do.
 fn refine_placements(pieces: &[Piece], placed: &mut [Option<Isometry3<f64>>], dominant: usize) {
-    let Some((frames, fit)) = pieces[dominant].fit.as_ref() else {
+    let Some((_, fit)) = pieces[dominant].fit.as_ref() else {
         return;
     };
     let Some(axis) = fit.axis.as_ref() else {
         return;
     };
-    // base_from_dominant at state 0, from its inlier samples.
-    let at_zero: Vec<Isometry3<f64>> = frames
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| fit.inliers[*i])
-        .filter_map(|(i, &f)| Some(motion(fit, -fit.states[i])? * pieces[dominant].relative[f]?))
-        .collect();
-    let Some(base_from_dominant) = crate::tracking::mean_pose(&at_zero) else {
+    let Some(base_from_dominant) = pieces[dominant].at_zero() else {
         return;
     };
     let mut members = Vec::new();
