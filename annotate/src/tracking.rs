@@ -8,8 +8,10 @@
 //!
 //! # Method
 //! 1. **Detection** per frame set and colour camera: `OpenCV`'s `ArUco` detector, then its
-//!    sub-pixel corner refinement (`cornerSubPix` as `CORNER_REFINE_SUBPIX` runs it, with a
-//!    7×7 window so small markers' corners are not pulled inwards) on the whole image. Each
+//!    sub-pixel corner refinement (`cornerSubPix` as `CORNER_REFINE_SUBPIX` runs it) on the
+//!    whole image, its window sized to the marker: 7×7 at most, and never reaching 0.7 of a
+//!    module inwards, so that it sees the outer corner alone and not the black border's inner
+//!    one (which pulled small markers' corners 2–4 px). Each
 //!    camera's frames are searched in order on a thread of their own (the reader on another):
 //!    every `k`-th frame ([`TrackOptions::full_frame_every`], 4) whole, the others only in
 //!    windows around where each marker seen so far was last seen and where its velocity takes
@@ -454,6 +456,36 @@ struct MarkerDetector {
     perimeter_rates: (f64, f64),
     /// Re-measures corners from the edges; `None` keeps `OpenCV`'s.
     edges: Option<EdgeRefiner>,
+    /// Modules across a marker: its bits plus the black border on both sides.
+    modules: f64,
+}
+
+/// The half-size of `cornerSubPix`'s window for a marker detected at `corners_px`, pixels:
+/// 0.7 of a module (the narrowest width across an edge over `modules`), at least 1 and at
+/// most `max_win`.
+///
+/// A window that reaches a module inwards takes in the black border's inner corner where the
+/// bit beside it is white, and `cornerSubPix` slides towards that corner, by the same 2–4 px in
+/// every frame set, so neither averaging nor the outlier tests catch it. With `OpenCV`'s 7×7
+/// window (half-size 3) for every marker, 40 of the 58 views of fridge-0013's base markers
+/// under 30 px had a corner over 1.5 px off (3 with this window), and in 8 of the benchmark's
+/// takes 28 % of the views of markers of 20–30 px had one over 2 px off (3.9 %; the
+/// detector's whole pixels, unrefined: 3.7 %).
+fn subpixel_half_window(corners_px: &[Point2<f64>; 4], modules: f64, max_win: i32) -> i32 {
+    let mut width = f64::INFINITY;
+    for k in 0..4 {
+        let a = corners_px[k];
+        let along = (corners_px[(k + 1) % 4] - a).normalize();
+        let normal = nalgebra::Vector2::new(-along.y, along.x);
+        let opposite = (corners_px[(k + 2) % 4].coords + corners_px[(k + 3) % 4].coords) / 2.0;
+        width = width.min((opposite - a.coords).dot(&normal).abs());
+    }
+    let win = (0.7 * width / modules).floor();
+    if win.is_finite() {
+        (win as i32).clamp(1, max_win.max(1))
+    } else {
+        1
+    }
 }
 
 /// How [`detect_take`] detects and refines corners.
@@ -481,6 +513,7 @@ impl MarkerDetector {
         let edges = refinement
             .edges
             .then(|| EdgeRefiner::new(refinement.response, dictionary.marker_bits));
+        let modules = f64::from(dictionary.marker_bits + 2);
         let dictionary = opencv::aruco::get_predefined_dictionary_i32(dictionary.opencv_id)
             .map_err(cv("loading the marker dictionary"))?;
         let mut params = opencv::aruco::DetectorParameters::create()
@@ -488,8 +521,9 @@ impl MarkerDetector {
         // The detector's own sub-pixel step (`CORNER_REFINE_SUBPIX`) is run by `detect` on
         // the whole frame, so that a marker found in a window gets the same corners.
         params.set_corner_refinement_method(opencv::aruco::CORNER_REFINE_NONE);
-        // A 7×7 window: OpenCV's default (half-size 5) reaches past the black border of markers
-        // smaller than ~36 px and biases their corners inwards.
+        // At most a 7×7 window: OpenCV's default (half-size 5) reaches past the black border of
+        // markers smaller than ~36 px and biases their corners inwards. Smaller markers get a
+        // smaller one ([`subpixel_half_window`]).
         params.set_corner_refinement_win_size(3);
         let perimeter_rates = (
             params.min_marker_perimeter_rate(),
@@ -500,6 +534,7 @@ impl MarkerDetector {
             params,
             perimeter_rates,
             edges,
+            modules,
         })
     }
 
@@ -586,8 +621,9 @@ impl MarkerDetector {
         Ok(out)
     }
 
-    /// `OpenCV`'s sub-pixel corner refinement of the detector's `CORNER_REFINE_SUBPIX` (same
-    /// window, iterations and accuracy, marker by marker) on the whole `width` × `height`
+    /// `OpenCV`'s sub-pixel corner refinement of the detector's `CORNER_REFINE_SUBPIX` (its
+    /// iterations and accuracy; its window at most, smaller for small markers:
+    /// [`subpixel_half_window`]), marker by marker, on the whole `width` × `height`
     /// image `grey`: where the corners were found (a window or the whole frame) cannot change
     /// them. A corner where `cornerSubPix` fails keeps the detector's pixel.
     fn refine_subpixel(
@@ -605,7 +641,7 @@ impl MarkerDetector {
         };
         let mat =
             Mat::new_rows_cols_with_data(rows, cols, grey).map_err(cv("wrapping an image"))?;
-        let win = self.params.corner_refinement_win_size();
+        let max_win = self.params.corner_refinement_win_size();
         let criteria = opencv::core::TermCriteria::new(
             opencv::core::TermCriteria_MAX_ITER + opencv::core::TermCriteria_EPS,
             self.params.corner_refinement_max_iterations(),
@@ -618,6 +654,7 @@ impl MarkerDetector {
                 .iter()
                 .map(|p| Point2f::new(p.x as f32, p.y as f32))
                 .collect();
+            let win = subpixel_half_window(corners_px, self.modules, max_win);
             opencv::imgproc::corner_sub_pix(
                 &mat,
                 &mut points,
@@ -3995,5 +4032,107 @@ mod corner_accuracy {
                 assert!(edges < 0.6 * opencv, "{category}: {edges} vs {opencv}");
             }
         }
+    }
+
+    /// Per marker view the detector finds in a short take of `category` (its sub-pixel step as
+    /// tracking runs it), the largest distance of a corner from the truth, pixels, and the
+    /// marker's shortest side.
+    fn largest_corner_errors(category: Category, seed: u64) -> Vec<(f64, f64)> {
+        let (_dir, path) = mono8_take(category, seed, 10.0, 1.0);
+        let truth = GroundTruth::load(&truth_path(&path)).unwrap();
+        let object = truth.object.as_ref().unwrap();
+        let take = Take::open(&path).unwrap();
+        let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
+        let mut detector = MarkerDetector::new(
+            dictionary,
+            Refinement {
+                edges: false,
+                response: CameraResponse::Srgb,
+                full_frame_every: 1,
+            },
+        )
+        .unwrap();
+        let mut out = Vec::new();
+        for set in take.frame_sets(&SyncOptions::default()).unwrap() {
+            let set = set.unwrap();
+            for frame in set.frames.values() {
+                if frame.kind != StreamKind::Color {
+                    continue;
+                }
+                let Some(sample) = truth.sample_at(frame.timestamp_ns) else {
+                    continue;
+                };
+                let cam = truth.rig.camera(&frame.stream).unwrap();
+                let camera_from_world = cam.camera_from_rig * truth.world_from_rig.inverse();
+                for d in detector.detect(&frame.image, None, Search::Frame).unwrap() {
+                    let Some(m) = object.markers.iter().position(|m| m.id == d.id) else {
+                        continue;
+                    };
+                    let camera_from_marker = camera_from_world * sample.world_from_marker[m];
+                    let truth_px: Vec<Point2<f64>> =
+                        pokenet_sim::marker_corners(object.markers[m].side_m)
+                            .iter()
+                            .filter_map(|c| {
+                                cam.intrinsics
+                                    .project(&(camera_from_marker * Point3::from(*c)))
+                            })
+                            .collect();
+                    if truth_px.len() != 4 {
+                        continue;
+                    }
+                    let largest = d
+                        .corners_px
+                        .iter()
+                        .zip(&truth_px)
+                        .map(|(a, b)| (a - b).norm())
+                        .fold(0.0, f64::max);
+                    out.push((largest, shortest_side_px(&d.corners_px)));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_subpixel_window_stays_inside_a_module() {
+        let square = |w: f64, h: f64| {
+            [
+                Point2::new(100.0, 100.0),
+                Point2::new(100.0 + w, 100.0),
+                Point2::new(100.0 + w, 100.0 + h),
+                Point2::new(100.0, 100.0 + h),
+            ]
+        };
+        // 4×4 markers: 6 modules across.
+        assert_eq!(subpixel_half_window(&square(25.0, 25.0), 6.0, 3), 2);
+        assert_eq!(subpixel_half_window(&square(60.0, 60.0), 6.0, 3), 3);
+        assert_eq!(subpixel_half_window(&square(12.0, 12.0), 6.0, 3), 1);
+        // Foreshortened: the narrow way decides.
+        assert_eq!(subpixel_half_window(&square(40.0, 16.0), 6.0, 3), 1);
+        // Degenerate corners still give a usable window.
+        assert_eq!(subpixel_half_window(&[Point2::origin(); 4], 6.0, 3), 1);
+    }
+
+    #[test]
+    fn small_markers_corners_stay_on_the_outer_corner() {
+        // fridge-0013's base as the 55-take benchmark has it: markers of 17–27 px seen at
+        // 60–65° by one camera. With a 7×7 `cornerSubPix` window for all of them, 40 of these
+        // 58 views had a corner over 1.5 px off, the same in every frame set (the window took
+        // in the black border's inner corner); 3 with the window kept inside the border.
+        let errors = largest_corner_errors(Category::Fridge, 13);
+        let small: Vec<f64> = errors
+            .iter()
+            .filter(|(_, side)| *side < 30.0)
+            .map(|(e, _)| *e)
+            .collect();
+        let off = small.iter().filter(|e| **e > 1.5).count();
+        eprintln!(
+            "{} views, {} of them of markers under 30 px, {off} of those with a corner over \
+             1.5 px off",
+            errors.len(),
+            small.len()
+        );
+        assert!(small.len() >= 30, "{}", small.len());
+        assert!(off * 10 <= small.len(), "{off} of {}", small.len());
     }
 }
