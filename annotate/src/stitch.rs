@@ -44,8 +44,12 @@
 //! the shared joint cannot explain (it keeps under half its inliers) leaves every placement
 //! as it was. The final fit over the stitched track checks them again. Where
 //! that fit chooses another joint type than the dominant group's, the placements were wrong
-//! after all and the link is left as it was tracked. Where the link's own markers cannot be
-//! placed but a dominant group can carry the link, the link is tracked by that group instead.
+//! after all, and the next group in the order above gives the model instead (box-0008: the
+//! lid's one small front marker, its depth noise along the camera's ray fitted as a 27 mm
+//! slide, placed the inner markers, and the track stitched through it turned by 20°); where
+//! no group's stitched track keeps its joint type, the link is left as it was tracked. Where
+//! the link's own markers cannot be placed but a dominant group can carry the link, the link
+//! is tracked by that group instead.
 //!
 //! The placements are made through the dominant group's joint, so a fit over the stitched
 //! track takes each placed group's six degrees of freedom as known and its 1σ is too small
@@ -120,6 +124,10 @@ const MAX_HAND_OVER_DEGREE: usize = 3;
 const SIDE_S: f64 = 0.4;
 /// Least frame sets of a group's track for it to be placed at all.
 const MIN_PLACE_FRAMES: usize = 3;
+
+/// Per piece, its placement on the dominant piece with what [`place`] returns beside it, or
+/// why it cannot be placed.
+type Placements = Vec<Result<(Isometry3<f64>, usize, bool), String>>;
 
 /// One tracked group of a link relative to the base: the link's own markers (`index` 0) or a
 /// detached group (`index` k + 1 for `detached[k]`).
@@ -878,11 +886,10 @@ fn stitch_link(
                     .is_some_and(|a| a.axis_sigma_deg <= CLEAR_TURN_MAX_SIGMA_DEG)
             })
     });
-    type Placements = Vec<Result<(Isometry3<f64>, usize, bool), String>>;
     /// Placed groups, no slide beside a clear turn, a clear motion, the sharpness of its own
     /// axis (its 1σ, negated), motion score.
     type Rank = (usize, bool, bool, f64, f64);
-    let mut best: Option<(usize, Rank, Placements)> = None;
+    let mut ranked: Vec<(usize, Rank, Placements)> = Vec::new();
     for &(d, score) in &candidates {
         let placements: Placements = (0..pieces.len())
             .map(|k| {
@@ -913,14 +920,46 @@ fn stitch_link(
             .filter(|s| moves_clearly && s.is_finite())
             .unwrap_or(f64::NEG_INFINITY);
         let key = (count, no_slide_beside_turn, moves_clearly, sharpness, score);
-        // In that order (no NaN: an unknown 1σ is −∞ sharp).
-        if best.as_ref().is_none_or(|(_, k, _)| key > *k) {
-            best = Some((d, key, placements));
+        ranked.push((d, key, placements));
+    }
+    // In that order (no NaN: an unknown 1σ is −∞ sharp); a stable sort keeps the earlier
+    // group first on a tie.
+    ranked.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap_or(std::cmp::Ordering::Equal));
+    // The first model whose stitched track still looks like its joint (see the module docs).
+    let mut first_mismatch: Option<String> = None;
+    for (dominant, _, placements) in ranked {
+        match stitch_through(
+            tracking, link, &pieces, dominant, placements, &times_s, &times_ns, options, warnings,
+        )? {
+            None => return Ok(()),
+            Some(reason) => {
+                first_mismatch.get_or_insert(reason);
+            }
         }
     }
-    let Some((dominant, _, placements)) = best else {
-        return Ok(());
-    };
+    if let Some(reason) = first_mismatch {
+        for g in &mut tracking.links[link].detached {
+            g.unplaced_because = Some(reason.clone());
+        }
+    }
+    Ok(())
+}
+
+/// Stitches `link`'s groups through the joint of piece `dominant` with `placements` (see
+/// [`stitch_link`]). Returns `None` where the stitched track fits the joint's type; else the
+/// link is left as it was and the reason is returned.
+#[allow(clippy::too_many_arguments)]
+fn stitch_through(
+    tracking: &mut Tracking,
+    link: usize,
+    pieces: &[Piece],
+    dominant: usize,
+    placements: Placements,
+    times_s: &[f64],
+    times_ns: &[u64],
+    options: &FitOptions,
+    warnings: &mut Vec<String>,
+) -> Result<Option<String>, AnnotateError> {
     let mut placed: Vec<Option<Isometry3<f64>>> = vec![None; pieces.len()];
     let mut reasons: Vec<Option<String>> = vec![None; pieces.len()];
     let mut frame_sets = vec![0; pieces.len()];
@@ -936,7 +975,7 @@ fn stitch_link(
         }
     }
     if options.shared_axis {
-        refine_placements(&pieces, &mut placed, dominant);
+        refine_placements(pieces, &mut placed, dominant);
     }
     let kind = pieces[dominant]
         .fit
@@ -1018,29 +1057,31 @@ fn stitch_link(
     // placements were wrong after all, and the link goes back to its own markers.
     let stitched = relative_poses(tracking, 0, &tracking.links[link].poses);
     let centroid = centroid_m(tracking.links[link].link_from_marker.values());
-    let refit = fit_relative(&stitched, &[], centroid, &times_ns, options)?;
+    let refit = fit_relative(&stitched, &[], centroid, times_ns, options)?;
     if let Some((_, fit)) = &refit
         && fit.kind != kind
     {
+        let reason = format!(
+            "the link's track stitched from them fits a {} joint, not the {kind} joint they were \
+             placed by",
+            fit.kind
+        );
         let mut restored = before;
         for g in &mut restored.detached {
-            g.unplaced_because = Some(format!(
-                "the link's track stitched from them fits a {} joint, not the {kind} joint they \
-                 were placed by",
-                fit.kind
-            ));
+            g.unplaced_because = Some(reason.clone());
         }
         tracking.links[link] = restored;
         warnings.retain(|w| !w.starts_with(&format!("link {name:?}: ")));
+        return Ok(Some(reason));
     } else if let Some(axis) = refit.as_ref().and_then(|(_, f)| f.axis.as_ref()) {
         // Two or more pieces make up the link's track (its own markers where placed, and
         // every placed group, the dominant one among them).
         if placed.iter().flatten().count() >= 2 {
             tracking.links[link].stitched_sigma =
-                stitched_sigma(&pieces, &placed, kind, &axis.direction, &axis.anchor_m);
+                stitched_sigma(pieces, &placed, kind, &axis.direction, &axis.anchor_m);
         }
     }
-    Ok(())
+    Ok(None)
 }
 
 #[cfg(test)]
