@@ -947,7 +947,8 @@ fn stitch_link(
 
 /// Stitches `link`'s groups through the joint of piece `dominant` with `placements` (see
 /// [`stitch_link`]). Returns `None` where the stitched track fits the joint's type; else the
-/// link is left as it was and the reason is returned.
+/// link and `warnings` are left as they were and the reason is returned (the caller gives it
+/// to the groups it cannot place).
 #[allow(clippy::too_many_arguments)]
 fn stitch_through(
     tracking: &mut Tracking,
@@ -1054,7 +1055,7 @@ fn stitch_through(
     });
     link_tracking.detached = detached;
     // The stitched track must still look like the joint it was stitched by; else the
-    // placements were wrong after all, and the link goes back to its own markers.
+    // placements were wrong after all, and the link goes back to how it was tracked.
     let stitched = relative_poses(tracking, 0, &tracking.links[link].poses);
     let centroid = centroid_m(tracking.links[link].link_from_marker.values());
     let refit = fit_relative(&stitched, &[], centroid, times_ns, options)?;
@@ -1066,11 +1067,7 @@ fn stitch_through(
              placed by",
             fit.kind
         );
-        let mut restored = before;
-        for g in &mut restored.detached {
-            g.unplaced_because = Some(reason.clone());
-        }
-        tracking.links[link] = restored;
+        tracking.links[link] = before;
         warnings.retain(|w| !w.starts_with(&format!("link {name:?}: ")));
         return Ok(Some(reason));
     } else if let Some(axis) = refit.as_ref().and_then(|(_, f)| f.axis.as_ref()) {

@@ -3842,9 +3842,14 @@ mod corner_accuracy {
         (dir, path)
     }
 
-    /// The marker views detected, and per view that the edges refined its id, shortest side and
-    /// mean corner error of `OpenCV`'s and of the refined corners.
-    fn corner_errors(category: Category, seed: u64) -> (usize, Vec<(u32, f64, f64, f64)>) {
+    /// Calls `visit` with every marker view the tracking's detector (`OpenCV`'s corners and its
+    /// sub-pixel step as tracking runs them) finds in a 1 s take of `category` at 10 fps, the
+    /// truth's corners for it, its image, its camera's lens and the markers' bits a side.
+    fn for_each_detection(
+        category: Category,
+        seed: u64,
+        mut visit: impl FnMut(&Detected, &[Point2<f64>; 4], Grey<'_>, &CameraIntrinsics, u32),
+    ) {
         let (_dir, path) = mono8_take(category, seed, 10.0, 1.0);
         let truth = GroundTruth::load(&truth_path(&path)).unwrap();
         let object = truth.object.as_ref().unwrap();
@@ -3859,9 +3864,6 @@ mod corner_accuracy {
             },
         )
         .unwrap();
-        let refiner = EdgeRefiner::new(CameraResponse::Srgb, dictionary.marker_bits);
-        let mut out = Vec::new();
-        let mut views = 0;
         for set in take.frame_sets(&SyncOptions::default()).unwrap() {
             let set = set.unwrap();
             for frame in set.frames.values() {
@@ -3894,35 +3896,45 @@ mod corner_accuracy {
                                     .project(&(camera_from_marker * Point3::from(*c)))
                             })
                             .collect();
-                    if truth_px.len() != 4 {
+                    let Ok(truth_px) = <[Point2<f64>; 4]>::try_from(truth_px) else {
                         continue;
-                    }
-                    views += 1;
+                    };
                     let grey = Grey {
                         data,
                         width: *width as usize,
                         height: *height as usize,
                     };
-                    let Some(refined) = refiner.refine(grey, &d.corners_px, Some(&cam.intrinsics))
-                    else {
-                        continue;
-                    };
-                    let mean = |c: &[Point2<f64>; 4]| {
-                        c.iter()
-                            .zip(&truth_px)
-                            .map(|(a, b)| (a - b).norm())
-                            .sum::<f64>()
-                            / 4.0
-                    };
-                    out.push((
-                        d.id,
-                        shortest_side_px(&d.corners_px),
-                        mean(&d.corners_px),
-                        mean(&refined),
-                    ));
+                    visit(&d, &truth_px, grey, &cam.intrinsics, dictionary.marker_bits);
                 }
             }
         }
+    }
+
+    /// The marker views detected, and per view that the edges refined its id, shortest side and
+    /// mean corner error of `OpenCV`'s and of the refined corners.
+    fn corner_errors(category: Category, seed: u64) -> (usize, Vec<(u32, f64, f64, f64)>) {
+        let mut out = Vec::new();
+        let mut views = 0;
+        for_each_detection(category, seed, |d, truth_px, grey, intrinsics, bits| {
+            views += 1;
+            let refiner = EdgeRefiner::new(CameraResponse::Srgb, bits);
+            let Some(refined) = refiner.refine(grey, &d.corners_px, Some(intrinsics)) else {
+                return;
+            };
+            let mean = |c: &[Point2<f64>; 4]| {
+                c.iter()
+                    .zip(truth_px)
+                    .map(|(a, b)| (a - b).norm())
+                    .sum::<f64>()
+                    / 4.0
+            };
+            out.push((
+                d.id,
+                shortest_side_px(&d.corners_px),
+                mean(&d.corners_px),
+                mean(&refined),
+            ));
+        });
         (views, out)
     }
 
@@ -4034,62 +4046,19 @@ mod corner_accuracy {
         }
     }
 
-    /// Per marker view the detector finds in a short take of `category` (its sub-pixel step as
-    /// tracking runs it), the largest distance of a corner from the truth, pixels, and the
-    /// marker's shortest side.
+    /// Per marker view the detector finds ([`for_each_detection`]), the largest distance of a
+    /// corner from the truth, pixels, and the marker's shortest side.
     fn largest_corner_errors(category: Category, seed: u64) -> Vec<(f64, f64)> {
-        let (_dir, path) = mono8_take(category, seed, 10.0, 1.0);
-        let truth = GroundTruth::load(&truth_path(&path)).unwrap();
-        let object = truth.object.as_ref().unwrap();
-        let take = Take::open(&path).unwrap();
-        let dictionary = ArucoDictionary::by_name(&truth_dictionary(&path)).unwrap();
-        let mut detector = MarkerDetector::new(
-            dictionary,
-            Refinement {
-                edges: false,
-                response: CameraResponse::Srgb,
-                full_frame_every: 1,
-            },
-        )
-        .unwrap();
         let mut out = Vec::new();
-        for set in take.frame_sets(&SyncOptions::default()).unwrap() {
-            let set = set.unwrap();
-            for frame in set.frames.values() {
-                if frame.kind != StreamKind::Color {
-                    continue;
-                }
-                let Some(sample) = truth.sample_at(frame.timestamp_ns) else {
-                    continue;
-                };
-                let cam = truth.rig.camera(&frame.stream).unwrap();
-                let camera_from_world = cam.camera_from_rig * truth.world_from_rig.inverse();
-                for d in detector.detect(&frame.image, None, Search::Frame).unwrap() {
-                    let Some(m) = object.markers.iter().position(|m| m.id == d.id) else {
-                        continue;
-                    };
-                    let camera_from_marker = camera_from_world * sample.world_from_marker[m];
-                    let truth_px: Vec<Point2<f64>> =
-                        pokenet_sim::marker_corners(object.markers[m].side_m)
-                            .iter()
-                            .filter_map(|c| {
-                                cam.intrinsics
-                                    .project(&(camera_from_marker * Point3::from(*c)))
-                            })
-                            .collect();
-                    if truth_px.len() != 4 {
-                        continue;
-                    }
-                    let largest = d
-                        .corners_px
-                        .iter()
-                        .zip(&truth_px)
-                        .map(|(a, b)| (a - b).norm())
-                        .fold(0.0, f64::max);
-                    out.push((largest, shortest_side_px(&d.corners_px)));
-                }
-            }
-        }
+        for_each_detection(category, seed, |d, truth_px, _, _, _| {
+            let largest = d
+                .corners_px
+                .iter()
+                .zip(truth_px)
+                .map(|(a, b)| (a - b).norm())
+                .fold(0.0, f64::max);
+            out.push((largest, shortest_side_px(&d.corners_px)));
+        });
         out
     }
 
