@@ -467,10 +467,10 @@ struct MarkerDetector {
 /// A window that reaches a module inwards takes in the black border's inner corner where the
 /// bit beside it is white, and `cornerSubPix` slides towards that corner, by the same 2–4 px in
 /// every frame set, so neither averaging nor the outlier tests catch it. With `OpenCV`'s 7×7
-/// window (half-size 3) for every marker, 40 of the 58 views of fridge-0013's base markers
-/// under 30 px had a corner over 1.5 px off (3 with this window), and in 8 of the benchmark's
-/// takes 28 % of the views of markers of 20–30 px had one over 2 px off (3.9 %; the
-/// detector's whole pixels, unrefined: 3.7 %).
+/// window (half-size 3) for every marker, 40 of the 58 views of markers under 30 px in
+/// fridge-0013's first second had a corner over 1.5 px off (3 with this window), and in 8 of
+/// the benchmark's takes 28 % of the views of markers of 20–30 px had one over 2 px off
+/// (3.9 %; the detector's whole pixels, unrefined: 3.7 %).
 fn subpixel_half_window(corners_px: &[Point2<f64>; 4], modules: f64, max_win: i32) -> i32 {
     let mut width = f64::INFINITY;
     for k in 0..4 {
@@ -4084,10 +4084,11 @@ mod corner_accuracy {
 
     #[test]
     fn small_markers_corners_stay_on_the_outer_corner() {
-        // fridge-0013's base as the 55-take benchmark has it: markers of 17–27 px seen at
-        // 60–65° by one camera. With a 7×7 `cornerSubPix` window for all of them, 40 of these
-        // 58 views had a corner over 1.5 px off, the same in every frame set (the window took
-        // in the black border's inner corner); 3 with the window kept inside the border.
+        // The first second of fridge-0013 as the 55-take benchmark has it (the same object and
+        // rig), its base markers of 17–27 px seen at 60–65° by one camera. With a 7×7
+        // `cornerSubPix` window for every marker, 40 of the 58 views of markers under 30 px had
+        // a corner over 1.5 px off, the same in every frame set (the window took in the black
+        // border's inner corner); 3 with the window kept inside the border.
         let errors = largest_corner_errors(Category::Fridge, 13);
         let small: Vec<f64> = errors
             .iter()
