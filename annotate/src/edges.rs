@@ -95,6 +95,18 @@ impl Line {
     }
 }
 
+/// A quad's width across its edge `k` (from corner `k` to `k + 1`, `normal` its unit normal
+/// either way): the distance from the edge to the opposite edge's midpoint, which
+/// foreshortening makes shorter than the edge's length.
+pub(crate) fn width_across_edge(
+    corners_px: &[Point2<f64>; 4],
+    k: usize,
+    normal: &Vector2<f64>,
+) -> f64 {
+    let opposite = (corners_px[(k + 2) % 4].coords + corners_px[(k + 3) % 4].coords) / 2.0;
+    (opposite - corners_px[k].coords).dot(normal).abs()
+}
+
 /// Total-least-squares line through `points`, with one pass that drops points over 3 robust
 /// standard deviations away; with the RMS distance of the points it kept.
 fn fit_line(points: &[Vector2<f64>]) -> Option<(Line, f64)> {
@@ -224,8 +236,7 @@ impl EdgeRefiner {
             // Reach: most of one module inwards (the black border), as far outwards. A module's
             // depth across this edge is the quad's width across it (the distance to the
             // opposite edge's midpoint), which foreshortening makes shorter than its length.
-            let opposite = (corners_px[(k + 2) % 4].coords + corners_px[(k + 3) % 4].coords) / 2.0;
-            let width = (opposite - a.coords).dot(&normal).abs();
+            let width = width_across_edge(corners_px, k, &normal);
             let reach = (0.8 * width / self.modules).clamp(1.0, 4.0);
             let steps = (reach / STEP_PX).floor() as i32;
             let reach = f64::from(steps) * STEP_PX;

@@ -474,11 +474,9 @@ struct MarkerDetector {
 fn subpixel_half_window(corners_px: &[Point2<f64>; 4], modules: f64, max_win: i32) -> i32 {
     let mut width = f64::INFINITY;
     for k in 0..4 {
-        let a = corners_px[k];
-        let along = (corners_px[(k + 1) % 4] - a).normalize();
+        let along = (corners_px[(k + 1) % 4] - corners_px[k]).normalize();
         let normal = nalgebra::Vector2::new(-along.y, along.x);
-        let opposite = (corners_px[(k + 2) % 4].coords + corners_px[(k + 3) % 4].coords) / 2.0;
-        width = width.min((opposite - a.coords).dot(&normal).abs());
+        width = width.min(crate::edges::width_across_edge(corners_px, k, &normal));
     }
     let win = (0.7 * width / modules).floor();
     if win.is_finite() {
