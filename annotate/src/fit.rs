@@ -1318,12 +1318,6 @@ fn finish(
     let anchor_sigma_m = anchor_sigma_m.max(jack_anchor_m);
     let state_sigma = (scale / state_information(&fit.model, fit.noise)).sqrt();
 
-    // Zero at the first sample (first inlier).
-    let first = fit.inliers.iter().position(|v| *v).unwrap_or(0);
-    let zero = fit.states[first];
-    for q in &mut fit.states {
-        *q -= zero;
-    }
     let floor = match kind {
         JointKind::Prismatic => ctx.options.onset.min_threshold_m,
         _ => ctx.options.onset.min_threshold_rad,
@@ -1332,102 +1326,21 @@ fn finish(
     // Per sample, its state σ over the typical inlier's (a far, small marker alone in view
     // scatters by degrees): onsets need a move beyond the threshold times it.
     let scales: Vec<f64> = state_sigmas(track, &fit.model, ctx.samples)
-        .map(|sigmas| {
-            let mut typical: Vec<f64> = (0..n)
-                .filter(|&i| fit.inliers[i])
-                .map(|i| sigmas[i])
-                .collect();
-            let median = median(&mut typical);
-            sigmas
-                .iter()
-                .map(|s| {
-                    if median > 0.0 {
-                        (s / median).max(1.0)
-                    } else {
-                        1.0
-                    }
-                })
-                .collect()
-        })
+        .map(|sigmas| relative_scales(&sigmas, &fit.inliers))
         .unwrap_or_default();
-    let detect = |states: &[f64]| {
-        onset::detect(
-            states,
-            &fit.inliers,
-            &scales,
-            track.timestamps_ns(),
-            threshold,
-            &ctx.options.onset,
-        )
-    };
-    let mut operations = detect(&fit.states);
-    // Where the joint rests at the start, its zero is the mean state of that rest, which is
-    // the first sample's state with less noise. Where it is already moving, the first
-    // well-measured inlier's state.
-    let rest: Vec<f64> = operations
-        .first()
-        .map(|op| {
-            (first..op.onset_sample)
-                .filter(|&i| {
-                    let scale = scales.get(i).copied().unwrap_or(1.0);
-                    fit.inliers[i]
-                        && scale <= onset::REST_MAX_SCALE
-                        && fit.states[i].abs() <= threshold * scale.max(1.0)
-                })
-                .map(|i| fit.states[i])
-                .collect()
-        })
-        .unwrap_or_default();
-    let mut zero_sample = first;
-    let shift = if rest.len() > 1 {
-        #[allow(clippy::cast_precision_loss)]
-        Some(rest.iter().sum::<f64>() / rest.len() as f64)
-    } else {
-        well_measured_zero(track, kind, &fit.inliers)
-            .filter(|&z| z != first)
-            .map(|z| {
-                zero_sample = z;
-                fit.states[z]
-            })
-    };
-    if let Some(shift) = shift {
-        for q in &mut fit.states {
-            *q -= shift;
-        }
-        if rest.len() > 1 {
-            operations = detect(&fit.states);
-        } else {
-            // Found from the first sample's state, which the detector takes as the first rest;
-            // only their states move.
-            for op in &mut operations {
-                op.from_state -= shift;
-                op.to_state -= shift;
-            }
-        }
-    }
-    // Sign: the first operation moves positive.
-    let direction = operations.first().map_or_else(
-        || {
-            fit.states
-                .iter()
-                .zip(&fit.inliers)
-                .filter(|(_, i)| **i)
-                .map(|(q, _)| *q)
-                .max_by(|a, b| a.abs().total_cmp(&b.abs()))
-                .unwrap_or(0.0)
-        },
-        |op| fit.states[op.onset_sample] - op.from_state,
+    let (zero_sample, mut operations) = zero_and_operations(
+        &mut fit.states,
+        &fit.inliers,
+        &scales,
+        track.timestamps_ns(),
+        threshold,
+        &ctx.options.onset,
+        well_measured_zero(track, kind, &fit.inliers),
     );
     let mut axis = fit.model.axis;
-    if direction < 0.0 {
+    if !first_operation_positive(&fit.states, &fit.inliers, &operations) {
         axis = -axis;
-        for q in &mut fit.states {
-            *q = -*q;
-        }
-        for op in &mut operations {
-            op.from_state = -op.from_state;
-            op.to_state = -op.to_state;
-        }
+        reverse_states(&mut fit.states, &mut operations);
     }
     let (lo, hi) = inlier_range(&fit.states, &fit.inliers);
     let anchor = anchor_of(&fit.model, &fit.centroid, &ctx.reference_in_child);
@@ -1478,6 +1391,123 @@ fn state_sigmas(track: &PoseTrack, model: &Model, samples: &[Sample]) -> Option<
             })
             .collect(),
     )
+}
+
+/// Per sample, its state σ over the typical (median) inlier's, at least 1; all 1 where the
+/// median is zero.
+pub(crate) fn relative_scales(sigmas: &[f64], inliers: &[bool]) -> Vec<f64> {
+    let mut typical: Vec<f64> = (0..sigmas.len())
+        .filter(|&i| inliers[i])
+        .map(|i| sigmas[i])
+        .collect();
+    let median = median(&mut typical);
+    sigmas
+        .iter()
+        .map(|s| {
+            if median > 0.0 {
+                (s / median).max(1.0)
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// Zeroes `states` as the conventions say and finds the operations: zero first at the first
+/// inlier; where the joint rests at the start, at the mean state of that rest (the first
+/// sample's state with less noise), else at `well_measured` (the first inlier measured at
+/// least as well as the median one) where given. Returns the zero sample and the operations
+/// (`scales`, `timestamps_ns`, `threshold` and `onset` as [`onset::detect`] takes them).
+pub(crate) fn zero_and_operations(
+    states: &mut [f64],
+    inliers: &[bool],
+    scales: &[f64],
+    timestamps_ns: Option<&[i64]>,
+    threshold: f64,
+    onset: &OnsetOptions,
+    well_measured: Option<usize>,
+) -> (usize, Vec<Operation>) {
+    let first = inliers.iter().position(|v| *v).unwrap_or(0);
+    let zero = states.get(first).copied().unwrap_or(0.0);
+    for q in states.iter_mut() {
+        *q -= zero;
+    }
+    let detect =
+        |states: &[f64]| onset::detect(states, inliers, scales, timestamps_ns, threshold, onset);
+    let mut operations = detect(states);
+    let rest: Vec<f64> = operations
+        .first()
+        .map(|op| {
+            (first..op.onset_sample)
+                .filter(|&i| {
+                    let scale = scales.get(i).copied().unwrap_or(1.0);
+                    inliers[i]
+                        && scale <= onset::REST_MAX_SCALE
+                        && states[i].abs() <= threshold * scale.max(1.0)
+                })
+                .map(|i| states[i])
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut zero_sample = first;
+    let shift = if rest.len() > 1 {
+        #[allow(clippy::cast_precision_loss)]
+        Some(rest.iter().sum::<f64>() / rest.len() as f64)
+    } else {
+        well_measured.filter(|&z| z != first).map(|z| {
+            zero_sample = z;
+            states[z]
+        })
+    };
+    if let Some(shift) = shift {
+        for q in states.iter_mut() {
+            *q -= shift;
+        }
+        if rest.len() > 1 {
+            operations = detect(states);
+        } else {
+            // Found from the first sample's state, which the detector takes as the first rest;
+            // only their states move.
+            for op in &mut operations {
+                op.from_state -= shift;
+                op.to_state -= shift;
+            }
+        }
+    }
+    (zero_sample, operations)
+}
+
+/// Whether the first operation moves the states positive (without operations: whether the
+/// inlier state furthest from zero is positive), as the axis sign convention wants.
+pub(crate) fn first_operation_positive(
+    states: &[f64],
+    inliers: &[bool],
+    operations: &[Operation],
+) -> bool {
+    let direction = operations.first().map_or_else(
+        || {
+            states
+                .iter()
+                .zip(inliers)
+                .filter(|(_, i)| **i)
+                .map(|(q, _)| *q)
+                .max_by(|a, b| a.abs().total_cmp(&b.abs()))
+                .unwrap_or(0.0)
+        },
+        |op| states[op.onset_sample] - op.from_state,
+    );
+    direction >= 0.0
+}
+
+/// The states and the operations' rest states negated, for an axis turned round.
+pub(crate) fn reverse_states(states: &mut [f64], operations: &mut [Operation]) {
+    for q in states.iter_mut() {
+        *q = -*q;
+    }
+    for op in operations {
+        op.from_state = -op.from_state;
+        op.to_state = -op.to_state;
+    }
 }
 
 /// The first inlier whose state is measured at least as well as the median inlier's, by the
