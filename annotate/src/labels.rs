@@ -15,7 +15,8 @@
 //!   as well; positive in the first operation; `null` where the link or its parent was unseen),
 //!   `inlier[f]`,
 //!   `observed_range` (what the demonstration showed, not the mechanism's limits), fit QA
-//!   figures and `operations` (onset and end times of each time it was moved).
+//!   figures (among them `corner_rms_px`, how well the joint's motion alone explains the
+//!   markers' corners) and `operations` (onset and end times of each time it was moved).
 //! - `order`: joint names by their first operation.
 //! - `qa`: warnings and per-link visibility.
 //! - `inputs`: every input file with its SHA-256; `software`: the program that wrote it.
@@ -129,6 +130,11 @@ pub struct JointLabel {
     pub outlier_fraction: f64,
     /// BIC of the runner-up model minus this one's.
     pub bic_margin: Option<f64>,
+    /// RMS of the marker corners' residuals, pixels, where the joint was adjusted to them
+    /// (every corner of the link's markers explained by the joint's motion alone; `null` where
+    /// it was not: a joint on a moving link, or labels written before it).
+    #[serde(default)]
+    pub corner_rms_px: Option<f64>,
     /// Each time it was moved.
     pub operations: Vec<OperationLabel>,
 }
@@ -339,6 +345,7 @@ mod tests {
                 residual_rms_deg: Some(0.1),
                 outlier_fraction: 0.0,
                 bic_margin: Some(100.0),
+                corner_rms_px: Some(0.2),
                 operations: vec![],
             }],
             order: vec!["base_to_door".into()],

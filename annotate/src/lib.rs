@@ -62,7 +62,19 @@
 //!    is fitted at once with one axis line shared and each group's pose at its zero free
 //!    ([`FitOptions::shared_axis`]), so each group pins the axis as well as its own views do
 //!    and the placements follow from that one joint rather than from one group's.
-//! 6. **States, sign, operations**: see the conventions.
+//! 6. **Corner adjustment** (in a take, [`AnnotateOptions::corner_adjustment`]): each joint on
+//!    the still base is fitted once more to the marker corners themselves, its axis line,
+//!    every marker's place on the link and every frame set's state at once (Levenberg–Marquardt
+//!    with Huber weights, the states eliminated by the Schur complement; the second camera's
+//!    views at their own time through the state's rate). The poses the fitter worked on were
+//!    each fitted to one frame set's corners with the markers placed once for the whole take:
+//!    a small marker seen by one camera pins its pose poorly along that camera's ray, and a
+//!    marker placed off moves every pose it is seen in by one offset. Fitted to the corners, a
+//!    frame set has one unknown, its state, and each marker's place follows from all its
+//!    views (the 55 benchmark takes: median axis error 0.073° → 0.047°, 95th percentile 1.13°
+//!    → 0.84°, median anchor 1.22 → 0.70 mm). The 1σ stays no smaller than the fit's; the
+//!    states are zeroed and their operations found again by the conventions.
+//! 7. **States, sign, operations**: see the conventions.
 //!
 //! # Conventions
 //! - **Frames**: a track holds `parent_from_child` (a
@@ -97,6 +109,7 @@
 //! - **Determinism**: the sample consensus draws from `ChaCha8` seeded by
 //!   [`FitOptions::seed`]; the same track and options give the same fit.
 
+mod adjust;
 mod edges;
 mod error;
 mod eval;

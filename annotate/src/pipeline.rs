@@ -58,6 +58,10 @@ pub struct AnnotateOptions {
     /// Whether each joint's 1σ is made no smaller than the spread of its refits with one of
     /// the link's markers left out in turn (see [`marker_jackknife`]).
     pub marker_jackknife: bool,
+    /// Whether each joint on the still base is adjusted to the marker corners at last: its
+    /// axis, its markers' places and every frame set's state at once (see
+    /// [`corner_adjustment`]).
+    pub corner_adjustment: bool,
 }
 
 impl Default for AnnotateOptions {
@@ -73,6 +77,7 @@ impl Default for AnnotateOptions {
             reparent_residual_ratio: 0.5,
             joint_constellation_rounds: 2,
             marker_jackknife: true,
+            corner_adjustment: true,
             max_axis_sigma_deg: 1.0,
             max_anchor_sigma_mm: 10.0,
         }
@@ -200,6 +205,9 @@ struct Candidate {
     parent: usize,
     frames: Vec<usize>,
     fit: JointFit,
+    /// RMS of the corners' residuals under the joint where it was adjusted to them
+    /// ([`corner_adjustment`]), pixels.
+    corner_rms_px: Option<f64>,
 }
 
 /// `reference_from_child` per frame set as a joint predicts it, `J(θ) · X` on the parent's
@@ -415,6 +423,139 @@ fn marker_jackknife(
     Ok(Some((axis_rad.to_degrees(), anchor_m * 1e3)))
 }
 
+/// `c`, a joint of `child` on the still base, adjusted to the corners of `child`'s marker
+/// views ([`crate::adjust`]); `None` where the take's views are not kept, the parent moves,
+/// or the adjustment fails (the fit then stays as it is).
+fn corner_adjustment(
+    tracking: &Tracking,
+    child: usize,
+    c: &Candidate,
+) -> Option<crate::adjust::Adjusted> {
+    if c.parent != 0 {
+        return None;
+    }
+    let axis = c.fit.axis?;
+    let (views, max_view_px) = crate::tracking::corner_views(tracking, child)?;
+    let reference_from_parent = static_pose(&tracking.links[0].poses)?;
+    let fit = &c.fit;
+    let relative = relative_poses(tracking, 0, &tracking.links[child].poses);
+    let at_zero: Vec<Isometry3<f64>> = c
+        .frames
+        .iter()
+        .enumerate()
+        .filter(|(s, _)| fit.inliers[*s])
+        .filter_map(|(s, &f)| Some(motion(fit, fit.states[s])?.inverse() * relative[f]?))
+        .collect();
+    let parent_from_link = crate::tracking::mean_pose(&at_zero)?;
+    let parent_from_marker = tracking.links[child]
+        .link_from_marker
+        .iter()
+        .map(|(id, x)| (*id, parent_from_link * x.isometry()))
+        .collect();
+    let t0_ns = tracking.frames.first().map_or(0, |f| f.timestamp_ns);
+    let times_s: Vec<f64> = tracking
+        .frames
+        .iter()
+        .map(|f| f.timestamp_ns.saturating_sub(t0_ns) as f64 * 1e-9)
+        .collect();
+    let start = crate::adjust::JointStart {
+        kind: fit.kind,
+        direction: axis.direction,
+        point_m: axis.anchor_m,
+        frames: &c.frames,
+        states: &fit.states,
+        inliers: &fit.inliers,
+        zero_sample: fit.zero_sample,
+        parent_from_marker,
+        reference_from_parent: *reference_from_parent.isometry(),
+        times_s: &times_s,
+        max_view_px,
+    };
+    crate::adjust::adjust_joint(&start, &views)
+}
+
+/// Puts `adjusted` ([`corner_adjustment`]) into `c`: the axis, the anchor and the states are
+/// the adjustment's, the 1σ of the axis and the anchor kept no smaller than the fit's. The
+/// states are zeroed and their operations found again by the conventions, with the
+/// adjustment's state 1σ (its states scatter less than the poses' did: the synthetic door's
+/// first rest and the start of its swing are told apart, where the fit's rest took in its
+/// first 2°); the axis is turned round if the first operation no longer moves positive.
+fn take_adjustment(
+    c: &mut Candidate,
+    adjusted: crate::adjust::Adjusted,
+    timestamps_ns: &[u64],
+    options: &FitOptions,
+) {
+    let fit = &mut c.fit;
+    let Some(axis) = fit.axis else { return };
+    let mut states = adjusted.states;
+    // The typical state 1σ is the first rest's: the first inliers, as many as a rest needs. A
+    // door facing the cameras turns its markers in depth, which pins its state several times
+    // worse than once it is open; relative to the median over the whole take the rest's
+    // samples would count as too poorly measured to make a rest.
+    let mut first_rest: Vec<f64> = adjusted
+        .state_sigmas
+        .iter()
+        .zip(&fit.inliers)
+        .filter_map(|(s, &inlier)| s.filter(|_| inlier))
+        .take(options.onset.rest_samples.max(2))
+        .collect();
+    if first_rest.is_empty() {
+        return;
+    }
+    let state_sigma = crate::fit::median(&mut first_rest);
+    let sigmas: Vec<f64> = adjusted
+        .state_sigmas
+        .iter()
+        .map(|s| s.unwrap_or(state_sigma))
+        .collect();
+    let scales: Vec<f64> = sigmas.iter().map(|s| (s / state_sigma).max(1.0)).collect();
+    let floor = match fit.kind {
+        JointKind::Prismatic => options.onset.min_threshold_m,
+        _ => options.onset.min_threshold_rad,
+    };
+    let threshold = (options.onset.sigmas * state_sigma).max(floor);
+    let well_measured = (0..sigmas.len()).find(|&s| fit.inliers[s] && sigmas[s] <= state_sigma);
+    let times: Vec<i64> = c
+        .frames
+        .iter()
+        .map(|&f| i64::try_from(timestamps_ns[f]).unwrap_or(i64::MAX))
+        .collect();
+    let (zero_sample, mut operations) = crate::fit::zero_and_operations(
+        &mut states,
+        &fit.inliers,
+        &scales,
+        Some(&times),
+        threshold,
+        &options.onset,
+        well_measured,
+    );
+    let mut direction = adjusted.direction;
+    if !crate::fit::first_operation_positive(&states, &fit.inliers, &operations) {
+        direction = -direction;
+        crate::fit::reverse_states(&mut states, &mut operations);
+    }
+    let (lo, hi) = states
+        .iter()
+        .zip(&fit.inliers)
+        .filter(|(_, i)| **i)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, (&q, _)| {
+            (a.0.min(q), a.1.max(q))
+        });
+    fit.states = states;
+    fit.zero_sample = zero_sample;
+    fit.operations = operations;
+    fit.state_sigma = state_sigma;
+    fit.observed_range = [lo, hi];
+    fit.axis = Some(crate::JointAxis {
+        direction,
+        anchor_m: adjusted.anchor_m,
+        axis_sigma_deg: axis.axis_sigma_deg.max(adjusted.axis_sigma_deg),
+        anchor_sigma_mm: axis.anchor_sigma_mm.max(adjusted.anchor_sigma_mm),
+    });
+    c.corner_rms_px = Some(adjusted.rms_px);
+}
+
 /// Largest ratio of a link's median reprojection RMS tracked again through its joint to the
 /// tracking's own for the new track to be kept ([`refit_through_joints`]): a marker placed
 /// better leaves the views it shares with the others fitting about as well or better
@@ -621,6 +762,7 @@ fn fit_on_frames(
                 parent,
                 frames,
                 fit,
+                corner_rms_px: None,
             }
         }),
     )
@@ -841,6 +983,21 @@ pub fn annotate_take(
             }
         }
     }
+    if options.corner_adjustment {
+        // Each joint on its own, in parallel (the take's detection has left the cores idle).
+        use rayon::prelude::*;
+        let adjusted: Vec<Option<crate::adjust::Adjusted>> = movable
+            .par_iter()
+            .zip(chosen.par_iter())
+            .map(|(&child, c)| corner_adjustment(&tracking, child, c.as_ref()?))
+            .collect();
+        let timestamps_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+        for (c, adjusted) in chosen.iter_mut().zip(adjusted) {
+            if let (Some(c), Some(adjusted)) = (c.as_mut(), adjusted) {
+                take_adjustment(c, adjusted, &timestamps_ns, &options.fit);
+            }
+        }
+    }
     // Labels.
     let name_of = |i: usize| tracking.links[i].name.clone();
     let mut links = Vec::new();
@@ -1005,6 +1162,7 @@ pub fn annotate_take(
             residual_rms_deg: fit.residual_rms_deg,
             outlier_fraction: fit.outlier_fraction,
             bic_margin: fit.bic_margin,
+            corner_rms_px: c.corner_rms_px,
             operations: fit
                 .operations
                 .iter()
@@ -1372,6 +1530,23 @@ mod tests {
         );
     }
 
+    /// A door joint's axis error (degrees) and anchor error (millimetres) in the camera frame
+    /// against the true `axis` through `hinge`.
+    fn door_axis_errors(
+        c: &super::Candidate,
+        tracking: &crate::Tracking,
+        axis: &nalgebra::Unit<Vector3<f64>>,
+        hinge: &nalgebra::Point3<f64>,
+    ) -> (f64, f64) {
+        let camera_from_base = static_pose(&tracking.links[0].poses).unwrap();
+        let a = c.fit.axis.as_ref().unwrap();
+        let direction = camera_from_base.transform_vector(&a.direction.into_inner());
+        let anchor = camera_from_base.transform_point(&a.anchor_m);
+        let angle = pokenet_geom::safe_acos(direction.dot(axis).abs()).to_degrees();
+        let off_mm = crate::fit::point_line_distance(&anchor, hinge, axis) * 1e3;
+        (angle, off_mm)
+    }
+
     /// fridge-0024's door: the marker seen alone while the door is near shut was placed
     /// wrong by the few views it shares with the other, and the frame sets it alone is seen in
     /// are off by as much; the joint fitted to both parts of the track lies between them.
@@ -1383,13 +1558,7 @@ mod tests {
             crate::tracking::synthetic::door_with_a_misplaced_marker(0.02);
         let options = crate::FitOptions::default();
         let errors = |c: &super::Candidate, tracking: &crate::Tracking| {
-            let camera_from_base = static_pose(&tracking.links[0].poses).unwrap();
-            let a = c.fit.axis.as_ref().unwrap();
-            let direction = camera_from_base.transform_vector(&a.direction.into_inner());
-            let anchor = camera_from_base.transform_point(&a.anchor_m);
-            let angle =
-                pokenet_geom::safe_acos(direction.dot(&axis.into_inner()).abs()).to_degrees();
-            let off_mm = crate::fit::point_line_distance(&anchor, &hinge, &axis.into_inner()) * 1e3;
+            let (angle, off_mm) = door_axis_errors(c, tracking, &axis, &hinge);
             (angle, off_mm, c.fit.residual_rms_mm)
         };
         let fit = super::fit_on(&tracking, 0, 1, &options).unwrap().unwrap();
@@ -1421,6 +1590,54 @@ mod tests {
         let fit = super::fit_on(&untouched, 0, 1, &options).unwrap().unwrap();
         super::refit_through_joints(&mut untouched, &[1], &mut [Some(fit)], 2, &options).unwrap();
         assert_eq!(untouched.links[1].poses, poses);
+    }
+
+    /// The same door adjusted to its corners instead: the misplaced marker's views are
+    /// explained by the joint's motion with the marker's place free, so the place comes out
+    /// right and the joint lies on the hinge without tracking the link again; the states
+    /// follow the door's true turn.
+    #[test]
+    fn a_door_adjusted_to_its_corners_places_its_misplaced_marker_itself() {
+        let (tracking, axis, hinge, truth) =
+            crate::tracking::synthetic::door_with_a_misplaced_marker(0.02);
+        let options = crate::FitOptions::default();
+        let mut c = super::fit_on(&tracking, 0, 1, &options).unwrap().unwrap();
+        let errors = |c: &super::Candidate| door_axis_errors(c, &tracking, &axis, &hinge);
+        let before = errors(&c);
+        let adjusted = super::corner_adjustment(&tracking, 1, &c).unwrap();
+        let timestamps_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
+        super::take_adjustment(&mut c, adjusted, &timestamps_ns, &options);
+        let after = errors(&c);
+        // Measured: 0.10° and 64.9 mm off before, 0.03° and 0.49 mm after (0.07 px RMS over
+        // the corners); the inliers' states 0.15° off at most.
+        assert!(before.1 > 3.0, "{before:?}");
+        assert!(
+            after.0 < 0.1 && after.1 < 1.0,
+            "{after:?} against {before:?}"
+        );
+        assert!(
+            c.corner_rms_px.is_some_and(|rms| rms < 0.2),
+            "{:?}",
+            c.corner_rms_px
+        );
+        // The inliers' states against the door's true turn from its zero frame set.
+        let zero = c.frames[c.fit.zero_sample];
+        let worst = c
+            .frames
+            .iter()
+            .zip(&c.fit.states)
+            .zip(&c.fit.inliers)
+            .filter(|(_, inlier)| **inlier)
+            .map(|((&f, q), _)| {
+                let turn = truth[zero].rotation.angle_to(&truth[f].rotation);
+                (q.abs() - turn).abs()
+            })
+            .fold(0.0, f64::max);
+        assert!(worst.to_degrees() < 0.2, "{:.3}°", worst.to_degrees());
+        // Without the take's views there is nothing to adjust.
+        let mut without = tracking.clone();
+        without.views = None;
+        assert!(super::corner_adjustment(&without, 1, &c).is_none());
     }
 
     #[test]

@@ -1261,7 +1261,7 @@ fn marker_corners_m(side_m: f64) -> [Point3<f64>; 4] {
 }
 
 /// Pixel of a camera-frame point and its 2×3 Jacobian; `None` at or behind the camera plane.
-fn project_with_jacobian(
+pub(crate) fn project_with_jacobian(
     k: &CameraIntrinsics,
     p: &Point3<f64>,
 ) -> Option<(Point2<f64>, Matrix2x3<f64>)> {
@@ -2971,6 +2971,65 @@ pub(crate) fn retrack_link(
         .map(|(id, x)| (*id, Transform::from_isometry(*x)))
         .collect();
     true
+}
+
+/// One marker view's corners as the corner-level joint adjustment takes them
+/// ([`crate::adjust`]): the view's camera, the marker's corners in its own frame and where
+/// they were seen.
+#[derive(Debug, Clone)]
+pub(crate) struct CornerView {
+    /// The frame set.
+    pub frame: usize,
+    /// The marker.
+    pub marker: u32,
+    /// The view's camera, from the reference frame the link poses are in.
+    pub camera_from_reference: Isometry3<f64>,
+    /// That camera's intrinsics.
+    pub intrinsics: CameraIntrinsics,
+    /// The view's time minus its frame set's, seconds.
+    pub offset_s: f64,
+    /// The marker's corners in its own frame, in detection order, metres.
+    pub corners_m: [Point3<f64>; 4],
+    /// Where they were seen (corner insets applied), pixels.
+    pub corners_px: [Point2<f64>; 4],
+}
+
+/// The views of `link`'s placed markers in every frame set with a pose, each whose corners
+/// its own best planar pose reprojects within [`TrackOptions::max_reprojection_px`] (RMS),
+/// and that limit; `None` without the take's views ([`Tracking::views`]). Views the link's
+/// pose fits dropped are kept: a marker placed wrong puts its views off every pose of the
+/// link's others, and where they are dropped the markers no longer share a frame set.
+pub(crate) fn corner_views(tracking: &Tracking, link: usize) -> Option<(Vec<CornerView>, f64)> {
+    let views = tracking.views.as_ref()?;
+    let lt = &tracking.links[link];
+    let (markers, frames) = views.links.get(link)?;
+    let rig_from_reference = views.reference_from_rig.inverse();
+    let mut kept = Vec::new();
+    for (f, observations) in frames.iter().enumerate() {
+        if lt.poses.get(f).copied().flatten().is_none() {
+            continue;
+        }
+        for o in observations {
+            let Some(&(_, side_m)) = markers.iter().find(|m| m.0 == o.marker) else {
+                continue;
+            };
+            let planar = o.solutions.first().is_some_and(|(_, e)| *e <= views.max_px);
+            if !lt.link_from_marker.contains_key(&o.marker) || !planar {
+                continue;
+            }
+            let cam = &views.cameras[o.camera];
+            kept.push(CornerView {
+                frame: f,
+                marker: o.marker,
+                camera_from_reference: cam.camera_from_rig * rig_from_reference,
+                intrinsics: cam.intrinsics,
+                offset_s: o.offset_s,
+                corners_m: marker_corners_m(side_m),
+                corners_px: o.corners_px,
+            });
+        }
+    }
+    Some((kept, views.max_px))
 }
 
 /// `link`'s views kept with the take ([`TakeViews`]) as a pose pass takes them, those of

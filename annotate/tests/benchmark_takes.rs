@@ -25,6 +25,11 @@ fn benchmark_take(dir: &Path, category: Category, seed: u64) -> PathBuf {
 /// The take labelled with the default settings and its own rig, and the labels' errors per
 /// joint; with the labels' warnings.
 fn label(recording: &Path) -> (Vec<JointEval>, Vec<String>) {
+    label_with(recording, &AnnotateOptions::default())
+}
+
+/// [`label`] with `options`.
+fn label_with(recording: &Path, options: &AnnotateOptions) -> (Vec<JointEval>, Vec<String>) {
     let truth = GroundTruth::load(&truth_path(recording)).unwrap();
     let id = &truth.object.as_ref().unwrap().object_id;
     let object_path = recording.with_file_name(format!("{id}.object.yaml"));
@@ -36,7 +41,7 @@ fn label(recording: &Path) -> (Vec<JointEval>, Vec<String>) {
         &rig,
         &object_path,
         &object,
-        &AnnotateOptions::default(),
+        options,
         &|_, _| {},
     )
     .unwrap();
@@ -70,4 +75,28 @@ fn a_lid_whose_front_marker_only_seems_to_slide_is_stitched_by_its_turning_marke
             .any(|w| w.contains("is tracked by the latter")),
         "{warnings:#?}"
     );
+}
+
+#[test]
+fn a_door_whose_small_markers_one_camera_sees_is_fitted_to_their_corners() {
+    // washing_machine-0017: while the door stands open its markers 21 and 32 are seen by cam1
+    // alone, at 55° and 24 px, on a line parallel to the hinge, and marker 35 (cam0 alone) was
+    // placed 6.4 mm off by them. The poses fitted per frame set carried a steady 10 mm error
+    // and the joint fitted to them was 1.89° off (1σ 3.2°); fitted to the corners themselves,
+    // with every marker's place free, it is 0.84° off.
+    let dir = tempfile::tempdir().unwrap();
+    let recording = benchmark_take(dir.path(), Category::WashingMachine, 17);
+    let door_axis_deg = |options: &AnnotateOptions| {
+        let (joints, warnings) = label_with(&recording, options);
+        let door = joints.iter().find(|j| j.child == "door").unwrap();
+        assert_eq!(door.kind, Some(JointKind::Revolute), "{warnings:#?}");
+        door.axis_deg.unwrap()
+    };
+    let adjusted = door_axis_deg(&AnnotateOptions::default());
+    let poses_only = door_axis_deg(&AnnotateOptions {
+        corner_adjustment: false,
+        ..AnnotateOptions::default()
+    });
+    assert!(adjusted < 1.0, "{adjusted:.2}°");
+    assert!(poses_only > 1.5, "{poses_only:.2}° without the adjustment");
 }

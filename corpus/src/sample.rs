@@ -173,6 +173,7 @@ mod tests {
                 residual_rms_deg: None,
                 outlier_fraction: 0.0,
                 bic_margin: None,
+                corner_rms_px: None,
                 operations: vec![OperationLabel {
                     onset_ns,
                     end_ns: Some(end_ns),

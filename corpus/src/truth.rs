@@ -90,6 +90,7 @@ pub fn labels_from_truth(truth: &GroundTruth, depth_stream: &str) -> Result<Labe
                 residual_rms_deg: None,
                 outlier_fraction: 0.0,
                 bic_margin: None,
+                corner_rms_px: None,
                 operations: object
                     .operations
                     .iter()
