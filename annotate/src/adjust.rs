@@ -14,18 +14,21 @@
 //!
 //! with `J` the joint's motion about (revolute) or along (prismatic) its axis line in the
 //! parent frame, `Y_m` the marker's pose in the parent frame at state zero, `τ` the view's
-//! time offset from its frame set and `θ̇_f` the state's rate there (from the fitted states,
-//! held). Unknowns: the axis line (direction, and for a revolute joint its place across the
-//! direction), every marker's `Y_m` and every inlier frame set's state. Levenberg–Marquardt
-//! with Huber weights on the corners, the states eliminated by the Schur complement (each
-//! view's corners depend on one state). The parent must stand still (the base): its averaged
-//! pose only changes coordinates, and the axis in the reference frame does not depend on it.
+//! time offset from its frame set and `θ̇_f` the state's rate there (held in a round: a
+//! quadratic's slope through the neighbouring states, taken again from the adjusted states
+//! after each round). Unknowns: the axis line (direction, and for a revolute joint its place
+//! across the direction), every marker's `Y_m` and every inlier frame set's state.
+//! Levenberg–Marquardt with Huber weights on the corners, the states eliminated by the Schur
+//! complement (each view's corners depend on one state), in [`ROUNDS`] rounds with the views
+//! the joint cannot explain dropped in between. The parent must stand still (the base): its
+//! averaged pose only changes coordinates, and the axis in the reference frame does not
+//! depend on it.
 //!
 //! Gauge: a marker's place at state zero and the states of the frame sets it is seen in trade
 //! one for the other (turn the marker back about the axis, add the turn to the states). Per
 //! group of markers linked by being seen in one frame set together, one frame set's state is
 //! held (the fit's zero sample for the group that has it); a group never seen with the others
-//! keeps the state its stitching handed over.
+//! keeps the mean of the states its stitching handed over.
 
 // Dense index arithmetic over small blocks reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]
@@ -440,9 +443,16 @@ pub(crate) fn adjust_joint(start: &JointStart<'_>, views: &[CornerView]) -> Opti
             None => start.states[s],
         })
         .collect();
-    // Uncertainty at the solution, undamped, scaled by the weighted residuals' chi-square.
+    // Uncertainty at the solution, undamped, scaled by the weighted residuals' chi-square. A
+    // marker none of whose views are left has no information; it is coupled to nothing, and a
+    // unit diagonal keeps the rest's inverse as it is.
     let normal = normal_equations(kind, &used, &x, free, n_free, k_px)?;
-    let (s, _, _) = reduced(&normal, 0.0);
+    let (mut s, _, _) = reduced(&normal, 0.0);
+    for i in 0..s.nrows() {
+        if normal.h_xx[(i, i)] <= 0.0 {
+            s[(i, i)] = 1.0;
+        }
+    }
     let n_params = s.nrows() + n_free;
     let covariance = s.cholesky()?.inverse();
     let dof = (2 * normal.corners).saturating_sub(n_params).max(1);
@@ -989,6 +999,31 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(spread < 0.002, "{spread}");
         assert!(axis_error_deg(&a, &scene) < 0.1, "{a:?}");
+    }
+
+    /// A placed marker none of whose views are left (all in outlier frame sets, or dropped)
+    /// has no information: the adjustment still stands, and the others' 1σ is what it was
+    /// (dishwasher-0048's door and storage_furniture-0031's left door were left unadjusted).
+    #[test]
+    fn a_placed_marker_without_views_leaves_the_adjustment_standing() {
+        let mut scene = Scene::new(JointKind::Revolute);
+        let views = scene.views(|_, _| true);
+        let (with_two, ..) = adjusted(&scene, &views, 0.0);
+        let facing = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        scene.markers.insert(
+            3,
+            Isometry3::from_parts(Translation3::new(0.1, 0.1, 1.1), facing),
+        );
+        let (with_unseen, ..) = adjusted(&scene, &views, 0.0);
+        assert!(
+            axis_error_deg(&with_unseen, &scene) < 0.05,
+            "{with_unseen:?}"
+        );
+        assert!(
+            (with_unseen.axis_sigma_deg - with_two.axis_sigma_deg).abs()
+                < 0.01 * with_two.axis_sigma_deg,
+            "{with_unseen:?} against {with_two:?}"
+        );
     }
 
     /// The analytic Jacobian of a view's corners against central differences of the

@@ -72,7 +72,7 @@
 //!    marker placed off moves every pose it is seen in by one offset. Fitted to the corners, a
 //!    frame set has one unknown, its state, and each marker's place follows from all its
 //!    views (the 55 benchmark takes: median axis error 0.073° → 0.047°, 95th percentile 1.13°
-//!    → 0.84°, median anchor 1.22 → 0.70 mm). The 1σ stays no smaller than the fit's; the
+//!    → 0.84°, median anchor 1.22 → 0.67 mm). The 1σ stays no smaller than the fit's; the
 //!    states are zeroed and their operations found again by the conventions.
 //! 7. **States, sign, operations**: see the conventions.
 //!

@@ -59,8 +59,8 @@ pub struct AnnotateOptions {
     /// the link's markers left out in turn (see [`marker_jackknife`]).
     pub marker_jackknife: bool,
     /// Whether each joint on the still base is adjusted to the marker corners at last: its
-    /// axis, its markers' places and every frame set's state at once (see
-    /// [`corner_adjustment`]).
+    /// axis, its markers' places and every frame set's state at once (the crate docs' Method,
+    /// item 6).
     pub corner_adjustment: bool,
 }
 
