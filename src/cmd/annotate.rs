@@ -208,6 +208,7 @@ struct JointSummary {
     residual_rms_mm: f64,
     outlier_fraction: f64,
     bic_margin: Option<f64>,
+    corner_rms_px: Option<f64>,
     first_onset_ns: Option<u64>,
 }
 
@@ -229,6 +230,7 @@ fn summary_of(recording: &Path, out: &Path, labels: &Labels) -> TakeSummary {
                 residual_rms_mm: j.residual_rms_mm,
                 outlier_fraction: j.outlier_fraction,
                 bic_margin: j.bic_margin,
+                corner_rms_px: j.corner_rms_px,
                 first_onset_ns: j.operations.first().map(|o| o.onset_ns),
             })
             .collect(),
@@ -307,6 +309,8 @@ fn labels_text(s: &TakeSummary) -> String {
                 format!("{:.2}", j.residual_rms_mm),
                 format!("{:.1}", j.outlier_fraction * 100.0),
                 j.bic_margin.map_or_else(String::new, |m| format!("{m:.0}")),
+                j.corner_rms_px
+                    .map_or_else(String::new, |r| format!("{r:.2}")),
             ]
         })
         .collect();
@@ -323,9 +327,10 @@ fn labels_text(s: &TakeSummary) -> String {
             "RMS mm",
             "outliers %",
             "BIC margin",
+            "corner RMS px",
         ],
         rows,
-        &[4, 5, 7, 8, 9],
+        &[4, 5, 7, 8, 9, 10],
     );
     text += &format!(
         "order of first operation: {}\n",
