@@ -41,6 +41,7 @@ use nalgebra::{
 };
 
 use crate::JointKind;
+use crate::model::tangent_basis;
 use crate::tracking::{CornerView, project_with_jacobian};
 
 /// The joint as the pose-level fit left it, and what the adjustment needs of the take.
@@ -121,11 +122,6 @@ struct Params {
     point_m: Point3<f64>,
     markers: Vec<Isometry3<f64>>,
     states: Vec<f64>,
-}
-
-/// Unit vectors `e1`, `e2` across `d` with `e1 × e2 = d`.
-fn across(d: &Unit<Vector3<f64>>) -> (Vector3<f64>, Vector3<f64>) {
-    crate::model::tangent_basis(d)
 }
 
 /// One corner's residual (pixels) and its Jacobian over `[axis (4; a prismatic joint's last
@@ -214,7 +210,7 @@ fn huber_cost(e: f64, k: f64) -> f64 {
 
 /// Corner residual norms of every view at `x`; `None` where one falls behind a camera.
 fn residual_norms(kind: JointKind, views: &[View<'_>], x: &Params) -> Option<Vec<f64>> {
-    let basis = across(&x.direction);
+    let basis = tangent_basis(&x.direction);
     let mut out = Vec::with_capacity(views.len() * 4);
     for v in views {
         for (r, _) in view_terms(kind, v, x, &basis)? {
@@ -263,7 +259,7 @@ fn normal_equations(
         weighted_sq: 0.0,
         corners: 0,
     };
-    let basis = across(&x.direction);
+    let basis = tangent_basis(&x.direction);
     for v in views {
         let m0 = n_axis + 6 * v.marker;
         let t = free[v.sample];
@@ -320,7 +316,7 @@ fn reduced(n: &Normal, lambda: f64) -> (DMatrix<f64>, DVector<f64>, DVector<f64>
 
 fn apply(kind: JointKind, x: &Params, dx: &DVector<f64>, dt: &[(usize, f64)]) -> Params {
     let n_axis = axis_params(kind);
-    let (e1, e2) = across(&x.direction);
+    let (e1, e2) = tangent_basis(&x.direction);
     let turn = UnitQuaternion::from_scaled_axis(e1 * dx[0] + e2 * dx[1]);
     let mut next = x.clone();
     next.direction = Unit::new_normalize(turn * x.direction.into_inner());
@@ -410,7 +406,7 @@ pub(crate) fn adjust_joint(start: &JointStart<'_>, views: &[CornerView]) -> Opti
         }
         // Views the joint cannot explain (a corner caught on the wrong edge, a misread id)
         // are dropped, as the tracking's pose fits drop them, and the rest adjusted again.
-        let basis = across(&x.direction);
+        let basis = tangent_basis(&x.direction);
         used.retain(|v| {
             view_terms(kind, v, &x, &basis).is_some_and(|terms| {
                 let sq: f64 = terms.iter().map(|(r, _)| r.norm_squared()).sum();
@@ -1048,7 +1044,7 @@ mod tests {
                 camera_from_parent: view.camera_from_reference * scene.reference_from_parent,
                 rate: 0.3,
             };
-            let basis = across(&x.direction);
+            let basis = tangent_basis(&x.direction);
             let analytic = view_terms(kind, &v, &x, &basis).unwrap();
             let n_axis = axis_params(kind);
             let residuals = |x: &Params| view_terms(kind, &v, x, &basis).unwrap().map(|t| t.0);

@@ -533,7 +533,8 @@ fn state_range(f: &Fitted) -> f64 {
     if hi >= lo { hi - lo } else { 0.0 }
 }
 
-fn inlier_range(states: &[f64], inliers: &[bool]) -> (f64, f64) {
+/// `(min, max)` of the inlier states; `(∞, −∞)` where there is none.
+pub(crate) fn inlier_range(states: &[f64], inliers: &[bool]) -> (f64, f64) {
     states
         .iter()
         .zip(inliers)

@@ -535,13 +535,7 @@ fn take_adjustment(
         direction = -direction;
         crate::fit::reverse_states(&mut states, &mut operations);
     }
-    let (lo, hi) = states
-        .iter()
-        .zip(&fit.inliers)
-        .filter(|(_, i)| **i)
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, (&q, _)| {
-            (a.0.min(q), a.1.max(q))
-        });
+    let (lo, hi) = crate::fit::inlier_range(&states, &fit.inliers);
     fit.states = states;
     fit.zero_sample = zero_sample;
     fit.operations = operations;
