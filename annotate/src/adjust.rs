@@ -36,13 +36,13 @@
 use std::collections::BTreeMap;
 
 use nalgebra::{
-    DMatrix, DVector, Isometry3, Matrix2x3, Matrix3, Point3, SMatrix, Translation3, Unit,
-    UnitQuaternion, Vector2, Vector3,
+    DMatrix, DVector, Isometry3, Matrix2x3, Matrix3, Point3, SMatrix, Unit, UnitQuaternion,
+    Vector2, Vector3,
 };
 
 use crate::JointKind;
 use crate::model::tangent_basis;
-use crate::tracking::{CornerView, project_with_jacobian};
+use crate::tracking::{CornerView, project_with_jacobian, small_motion};
 
 /// The joint as the pose-level fit left it, and what the adjustment needs of the take.
 pub(crate) struct JointStart<'a> {
@@ -229,11 +229,13 @@ fn axis_params(kind: JointKind) -> usize {
 struct Normal {
     h_xx: DMatrix<f64>,
     h_xt: DMatrix<f64>,
-    h_tt: DVector<f64>,
     g_x: DVector<f64>,
     g_t: DVector<f64>,
-    /// Per sample (free or not): its state's information, `Σ w·j_θ²`.
+    /// Per sample (free or not): its state's information, `Σ w·j_θ²` (the diagonal `H_θθ`
+    /// of the free ones).
     h_state: Vec<f64>,
+    /// Per free state: its sample.
+    free_sample: Vec<usize>,
     /// Σ w·e², and the corners counted.
     weighted_sq: f64,
     corners: usize,
@@ -252,10 +254,14 @@ fn normal_equations(
     let mut n = Normal {
         h_xx: DMatrix::zeros(p, p),
         h_xt: DMatrix::zeros(p, n_free),
-        h_tt: DVector::zeros(n_free),
         g_x: DVector::zeros(p),
         g_t: DVector::zeros(n_free),
         h_state: vec![0.0; x.states.len()],
+        free_sample: free
+            .iter()
+            .enumerate()
+            .filter_map(|(s, t)| t.map(|_| s))
+            .collect(),
         weighted_sq: 0.0,
         corners: 0,
     };
@@ -289,7 +295,6 @@ fn normal_equations(
             }
             n.h_state[v.sample] += jtj[(10, 10)];
             if let Some(t) = t {
-                n.h_tt[t] += jtj[(10, 10)];
                 n.g_t[t] += jtr[10];
             }
         }
@@ -304,7 +309,12 @@ fn reduced(n: &Normal, lambda: f64) -> (DMatrix<f64>, DVector<f64>, DVector<f64>
     for i in 0..s.nrows() {
         s[(i, i)] += lambda * n.h_xx[(i, i)].max(1e-12);
     }
-    let d: DVector<f64> = n.h_tt.map(|h| h * (1.0 + lambda) + 1e-12);
+    let d = DVector::from_iterator(
+        n.free_sample.len(),
+        n.free_sample
+            .iter()
+            .map(|&s| n.h_state[s] * (1.0 + lambda) + 1e-12),
+    );
     let mut g = n.g_x.clone();
     for t in 0..d.len() {
         let h = n.h_xt.column(t);
@@ -325,11 +335,7 @@ fn apply(kind: JointKind, x: &Params, dx: &DVector<f64>, dt: &[(usize, f64)]) ->
     }
     for (m, pose) in next.markers.iter_mut().enumerate() {
         let o = n_axis + 6 * m;
-        let delta = Isometry3::from_parts(
-            Translation3::new(dx[o + 3], dx[o + 4], dx[o + 5]),
-            UnitQuaternion::from_scaled_axis(Vector3::new(dx[o], dx[o + 1], dx[o + 2])),
-        );
-        *pose *= delta;
+        *pose *= small_motion(&dx.fixed_rows::<6>(o).into_owned());
     }
     for &(s, d) in dt {
         next.states[s] += d;
@@ -710,6 +716,7 @@ fn anchor(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Translation3;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

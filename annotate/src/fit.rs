@@ -1319,11 +1319,7 @@ fn finish(
     let anchor_sigma_m = anchor_sigma_m.max(jack_anchor_m);
     let state_sigma = (scale / state_information(&fit.model, fit.noise)).sqrt();
 
-    let floor = match kind {
-        JointKind::Prismatic => ctx.options.onset.min_threshold_m,
-        _ => ctx.options.onset.min_threshold_rad,
-    };
-    let threshold = (ctx.options.onset.sigmas * state_sigma).max(floor);
+    let threshold = onset_threshold(kind, state_sigma, &ctx.options.onset);
     // Per sample, its state σ over the typical inlier's (a far, small marker alone in view
     // scatters by degrees): onsets need a move beyond the threshold times it.
     let scales: Vec<f64> = state_sigmas(track, &fit.model, ctx.samples)
@@ -1392,6 +1388,16 @@ fn state_sigmas(track: &PoseTrack, model: &Model, samples: &[Sample]) -> Option<
             })
             .collect(),
     )
+}
+
+/// How far a state must move from its rest for an onset: [`OnsetOptions::sigmas`] times the
+/// typical state 1σ, at least the kind's floor.
+pub(crate) fn onset_threshold(kind: JointKind, state_sigma: f64, onset: &OnsetOptions) -> f64 {
+    let floor = match kind {
+        JointKind::Prismatic => onset.min_threshold_m,
+        _ => onset.min_threshold_rad,
+    };
+    (onset.sigmas * state_sigma).max(floor)
 }
 
 /// Per sample, its state σ over the typical (median) inlier's, at least 1; all 1 where the

@@ -428,6 +428,7 @@ fn marker_jackknife(
 /// or the adjustment fails (the fit then stays as it is).
 fn corner_adjustment(
     tracking: &Tracking,
+    reference_from_base: &Transform<Camera, Link>,
     child: usize,
     c: &Candidate,
 ) -> Option<crate::adjust::Adjusted> {
@@ -436,7 +437,6 @@ fn corner_adjustment(
     }
     let axis = c.fit.axis?;
     let (views, max_view_px) = crate::tracking::corner_views(tracking, child)?;
-    let reference_from_parent = static_pose(&tracking.links[0].poses)?;
     let fit = &c.fit;
     let relative = relative_poses(tracking, 0, &tracking.links[child].poses);
     let at_zero: Vec<Isometry3<f64>> = c
@@ -467,7 +467,7 @@ fn corner_adjustment(
         inliers: &fit.inliers,
         zero_sample: fit.zero_sample,
         parent_from_marker,
-        reference_from_parent: *reference_from_parent.isometry(),
+        reference_from_parent: *reference_from_base.isometry(),
         times_s: &times_s,
         max_view_px,
     };
@@ -510,11 +510,7 @@ fn take_adjustment(
         .map(|s| s.unwrap_or(state_sigma))
         .collect();
     let scales: Vec<f64> = sigmas.iter().map(|s| (s / state_sigma).max(1.0)).collect();
-    let floor = match fit.kind {
-        JointKind::Prismatic => options.onset.min_threshold_m,
-        _ => options.onset.min_threshold_rad,
-    };
-    let threshold = (options.onset.sigmas * state_sigma).max(floor);
+    let threshold = crate::fit::onset_threshold(fit.kind, state_sigma, &options.onset);
     let well_measured = (0..sigmas.len()).find(|&s| fit.inliers[s] && sigmas[s] <= state_sigma);
     let times: Vec<i64> = c
         .frames
@@ -977,13 +973,19 @@ pub fn annotate_take(
             }
         }
     }
-    if options.corner_adjustment {
+    // The still base's pose, averaged over the take.
+    let reference_from_base = static_pose(&tracking.links[base].poses);
+    if options.corner_adjustment
+        && let Some(reference_from_base) = &reference_from_base
+    {
         // Each joint on its own, in parallel (the take's detection has left the cores idle).
         use rayon::prelude::*;
         let adjusted: Vec<Option<crate::adjust::Adjusted>> = movable
             .par_iter()
             .zip(chosen.par_iter())
-            .map(|(&child, c)| corner_adjustment(&tracking, child, c.as_ref()?))
+            .map(|(&child, c)| {
+                corner_adjustment(&tracking, reference_from_base, child, c.as_ref()?)
+            })
             .collect();
         let timestamps_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
         for (c, adjusted) in chosen.iter_mut().zip(adjusted) {
@@ -1076,7 +1078,7 @@ pub fn annotate_take(
         // made), or a movable parent's at the first frame of the track, averaged over the rest
         // of the parent about that frame.
         let reference_from_parent = if c.parent == base {
-            static_pose(&tracking.links[base].poses)
+            reference_from_base
         } else {
             let parent_fit = movable
                 .iter()
@@ -1598,7 +1600,8 @@ mod tests {
         let mut c = super::fit_on(&tracking, 0, 1, &options).unwrap().unwrap();
         let errors = |c: &super::Candidate| door_axis_errors(c, &tracking, &axis, &hinge);
         let before = errors(&c);
-        let adjusted = super::corner_adjustment(&tracking, 1, &c).unwrap();
+        let reference_from_base = static_pose(&tracking.links[0].poses).unwrap();
+        let adjusted = super::corner_adjustment(&tracking, &reference_from_base, 1, &c).unwrap();
         let timestamps_ns: Vec<u64> = tracking.frames.iter().map(|f| f.timestamp_ns).collect();
         super::take_adjustment(&mut c, adjusted, &timestamps_ns, &options);
         let after = errors(&c);
@@ -1631,7 +1634,7 @@ mod tests {
         // Without the take's views there is nothing to adjust.
         let mut without = tracking.clone();
         without.views = None;
-        assert!(super::corner_adjustment(&without, 1, &c).is_none());
+        assert!(super::corner_adjustment(&without, &reference_from_base, 1, &c).is_none());
     }
 
     #[test]

@@ -1287,7 +1287,7 @@ pub(crate) fn project_with_jacobian(
 
 /// The rigid motion `exp(δ)` of a 6-vector `(ω, v)`: rotation by the Rodrigues vector `ω`,
 /// then translation `v` (first-order, which is all the solver and the motion model need).
-fn small_motion(delta: &Vector6<f64>) -> Isometry3<f64> {
+pub(crate) fn small_motion(delta: &Vector6<f64>) -> Isometry3<f64> {
     Isometry3::from_parts(
         Translation3::new(delta[3], delta[4], delta[5]),
         UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
